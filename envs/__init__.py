@@ -1,0 +1,67 @@
+"""The environment layer: ``envs.make(name)`` returns a Brax-API env.
+
+Every env returned here has ``reset(rng) -> State`` and
+``step(state, action) -> State`` for ONE env (batch with ``jax.vmap``), actions
+in [-1, 1]^action_size, and is wrapped in :class:`envs.wrappers.EpisodeWrapper`
+(1000-step time limit, auto-reset, termination kept apart from truncation).
+
+Names: the paper's six MuJoCo tasks (``ant``, ``halfcheetah``, ``hopper``,
+``humanoid``, ``inverted_double_pendulum``, ``walker2d``), their Gymnasium ids
+as aliases (``Hopper-v4``...), and any other Brax env name. For now the six
+tasks are Brax's own MJX-backed envs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+# mujoco.mjx prints "Failed to import warp" (its optional GPU backend) on every
+# first import on a CPU machine; it is noise for our users, so import it quietly.
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax import envs as _brax
+
+from envs.wrappers import EpisodeWrapper
+
+# The paper's tasks under this project's names, with their Gymnasium ids.
+PAPER_TASKS = {
+    "ant": "Ant-v4",
+    "halfcheetah": "HalfCheetah-v4",
+    "hopper": "Hopper-v4",
+    "humanoid": "Humanoid-v4",
+    "inverted_double_pendulum": "InvertedDoublePendulum-v4",
+    "walker2d": "Walker2d-v4",
+}
+_GYM_ALIASES = {gym_id.lower(): name for name, gym_id in PAPER_TASKS.items()}
+
+
+def available() -> list[str]:
+    """All names :func:`make` accepts (aliases excluded), sorted."""
+    return sorted(set(PAPER_TASKS) | set(_brax._envs))
+
+
+def canonical_name(name: str) -> str:
+    """Maps an alias (e.g. ``Hopper-v4``) to its env name; raises ValueError if unknown."""
+    key = name.lower()
+    if key in _GYM_ALIASES:
+        return _GYM_ALIASES[key]
+    if name in available():
+        return name
+    raise ValueError(f"unknown env '{name}'; accepted: {', '.join(available())}")
+
+
+def make(name: str, episode_length: int = 1000, backend: str = "mjx", **kwargs):
+    """Builds the env ``name`` wrapped with time limit and auto-reset.
+
+    Args:
+      name: an env name or alias (see :func:`available`).
+      episode_length: time limit in env steps; reaching it is truncation.
+      backend: Brax physics backend for Brax envs (``mjx`` by default).
+      **kwargs: passed to the env constructor.
+    """
+    name = canonical_name(name)
+    env = _brax.get_environment(name, backend=backend, **kwargs)
+    return EpisodeWrapper(env, episode_length=episode_length)
+
+
+__all__ = ["PAPER_TASKS", "EpisodeWrapper", "available", "canonical_name", "make"]

@@ -1,0 +1,97 @@
+"""Episode bookkeeping for Brax-API environments: time limit and auto-reset.
+
+Brax's and MuJoCo Playground's own auto-reset wrappers replace the observation
+of a finished episode with a cached first state, which loses the true final
+observation (truncated episodes then bootstrap from the wrong state) and makes
+every episode start from the same initial state. This wrapper avoids both:
+the true last observation is kept in ``info["next_obs"]`` and every reset draws
+a fresh initial state with a fresh key carried in ``info["reset_rng"]``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+
+
+class EpisodeWrapper(Wrapper):
+    """Time limit plus auto-reset that keeps termination and truncation apart.
+
+    State ``info`` fields added (per env, shapes for one unbatched env):
+      reset_rng    PRNG key, split on every step to draw reset states
+      steps        int32 (), steps taken in the current episode
+      next_obs     (obs_dim,), observation reached by the last step, *before*
+                   any reset: the s' to store in the replay buffer
+      terminated   float32 (), 1 when the task ended the episode (bootstrap 0)
+      truncated    float32 (), 1 when the time limit ended it (still bootstraps)
+      episode_return  float32 (), return of the running episode
+      last_return  float32 (), return of the last finished episode
+      last_length  int32 (), length of the last finished episode
+    ``state.done`` is terminated or truncated; ``state.obs`` is already the
+    first observation of the next episode where done is 1.
+    """
+
+    def __init__(self, env: Env, episode_length: int = 1000):
+        super().__init__(env)
+        if episode_length <= 0:
+            raise ValueError(f"episode_length must be positive, got {episode_length}")
+        self.episode_length = int(episode_length)
+
+    def reset(self, rng: jax.Array) -> State:
+        rng, reset_rng = jax.random.split(rng)
+        state = self.env.reset(reset_rng)
+        zero = jnp.zeros((), jnp.float32)
+        info = dict(state.info)
+        info.update(
+            reset_rng=rng,
+            steps=jnp.zeros((), jnp.int32),
+            next_obs=state.obs,
+            terminated=zero,
+            truncated=zero,
+            episode_return=zero,
+            last_return=zero,
+            last_length=jnp.zeros((), jnp.int32),
+        )
+        return state.replace(info=info, done=zero)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        rng, reset_rng = jax.random.split(state.info["reset_rng"])
+        inner_info = {k: v for k, v in state.info.items() if k not in _OWN_KEYS}
+        stepped = self.env.step(state.replace(info=inner_info), action)
+
+        steps = state.info["steps"] + 1
+        # Inner envs report done as a float; compare, never branch.
+        terminated = (stepped.done > 0.5).astype(jnp.float32)
+        truncated = ((steps >= self.episode_length) & (terminated < 0.5)).astype(jnp.float32)
+        done = jnp.maximum(terminated, truncated)
+        episode_return = state.info["episode_return"] + stepped.reward
+
+        fresh = self.env.reset(reset_rng)
+        is_done = done > 0.5
+
+        def pick(new, old):
+            return jnp.where(is_done, new, old)
+
+        pipeline_state = jax.tree_util.tree_map(pick, fresh.pipeline_state, stepped.pipeline_state)
+        obs = jnp.where(is_done, fresh.obs, stepped.obs)
+        info = dict(stepped.info)
+        for key in fresh.info:
+            if key in info:
+                info[key] = jax.tree_util.tree_map(pick, fresh.info[key], info[key])
+        info.update(
+            reset_rng=rng,
+            steps=jnp.where(is_done, 0, steps).astype(jnp.int32),
+            next_obs=stepped.obs,
+            terminated=terminated,
+            truncated=truncated,
+            episode_return=jnp.where(is_done, 0.0, episode_return),
+            last_return=jnp.where(is_done, episode_return, state.info["last_return"]),
+            last_length=jnp.where(is_done, steps, state.info["last_length"]).astype(jnp.int32),
+        )
+        return stepped.replace(pipeline_state=pipeline_state, obs=obs, done=done, info=info)
+
+
+_OWN_KEYS = frozenset(
+    ["reset_rng", "steps", "next_obs", "terminated", "truncated", "episode_return", "last_return", "last_length"]
+)

@@ -1,0 +1,204 @@
+"""Run configuration: one documented dataclass, the paper's presets, validation.
+
+Defaults are the paper's Table 4; per-environment values (target entropy,
+pessimism beta, dropout, training length) come from Table 5 and section 6 and
+apply wherever the user left a field unset (None).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+ALGORITHMS = ("stac",)
+
+
+@dataclass(frozen=True)
+class EnvPreset:
+    """Per-environment values from the paper's Table 5 and section 6."""
+
+    target_entropy: float
+    beta: float
+    dropout: float
+    total_steps: int
+
+
+# Table 5 (target entropy, beta, dropout); 300k steps, 50k for the pendulum.
+PRESETS = {
+    "ant": EnvPreset(-4.0, 0.5, 0.01, 300_000),
+    "halfcheetah": EnvPreset(-3.0, 0.25, 0.0, 300_000),
+    "hopper": EnvPreset(-1.0, 0.5, 0.005, 300_000),
+    "humanoid": EnvPreset(-8.0, 1.0, 0.01, 300_000),
+    "inverted_double_pendulum": EnvPreset(-1.0, 1.0, 0.01, 50_000),
+    "walker2d": EnvPreset(-3.0, 0.5, 0.0, 300_000),
+    "BipedalWalker-v3": EnvPreset(-2.0, 0.5, 0.005, 300_000),
+    "BipedalWalkerHardcore-v3": EnvPreset(-2.0, 0.0, 0.0, 300_000),
+}
+# Envs the paper did not run: SAC's usual -|A| entropy, mid-range beta and dropout.
+DEFAULT_BETA = 0.5
+DEFAULT_DROPOUT = 0.01
+DEFAULT_TOTAL_STEPS = 300_000
+
+
+class ConfigError(ValueError):
+    """A bad setting; its message is one line naming the field and accepted values."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every setting of a run. ``None`` means: take the env's paper preset."""
+
+    env: str = "halfcheetah"
+    """Env name: ant, halfcheetah, hopper, humanoid, inverted_double_pendulum, walker2d, or any Brax env."""
+    algo: str = "stac"
+    """Algorithm (stac)."""
+    num_envs: int = 16
+    """Envs stepped as one batch; one vector step adds num_envs transitions."""
+    utd: int = 1
+    """Gradient updates per transition (UTD ratio G); a vector step runs num_envs*utd updates."""
+    total_steps: Optional[int] = None
+    """Transitions to collect (preset: 300k, 50k for inverted_double_pendulum)."""
+    start_steps: int = 10_000
+    """Transitions collected with uniformly random actions before any update."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (allocated: min(buffer_size, total_steps))."""
+    batch_size: int = 256
+    """Minibatch size of each gradient update."""
+    eval_every: int = 5_000
+    """Evaluate after every this many transitions (paper protocol: 1000)."""
+    eval_episodes: int = 5
+    """Evaluation episodes, run as one batch of separate envs (paper protocol: 1)."""
+    seed: int = 0
+    """Seed of everything: network init, envs, dropout, sampling."""
+    beta: Optional[float] = None
+    """Pessimism on the critic's sigma in TD target and policy loss (preset: Table 5)."""
+    dropout: Optional[float] = None
+    """Dropout rate of critic and policy, in [0, 1) (preset: Table 5)."""
+    target_entropy: Optional[float] = None
+    """Target policy entropy for the temperature (preset: Table 5, else -action_size)."""
+    target_dropout: bool = True
+    """Keep dropout on in the target critic; off is the paper's 'ntd' ablation."""
+    gamma: float = 0.99
+    """Discount factor."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the policy."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log alpha."""
+    init_alpha: float = 1.0
+    """Initial temperature alpha."""
+    polyak: float = 0.995
+    """Target-critic smoothing rho: theta_bar <- rho*theta_bar + (1-rho)*theta."""
+    hidden: tuple = (256, 256)
+    """Hidden layer widths of critic and policy."""
+    episode_length: int = 1000
+    """Time limit in env steps (reaching it is truncation, which still bootstraps)."""
+    eval_deterministic: bool = True
+    """Evaluate with the policy's mean action and dropout off (else sample, dropout on)."""
+    chunk_steps: int = 1_000
+    """Transitions per compiled chunk between progress-bar updates (rounded up to num_envs)."""
+    out: Optional[str] = None
+    """Run directory (default runs/<env>-<algo>-seed<k>-<time>)."""
+
+    # -- derived values -------------------------------------------------------
+    @property
+    def preset(self) -> Optional[EnvPreset]:
+        return PRESETS.get(self.env)
+
+    @property
+    def steps_per_chunk(self) -> int:
+        """Vector steps in one compiled chunk."""
+        return max(1, math.ceil(self.chunk_steps / self.num_envs))
+
+    @property
+    def buffer_capacity(self) -> int:
+        return min(self.buffer_size, self.total_steps + self.num_envs)
+
+    def resolved(self, action_size: Optional[int] = None) -> "Config":
+        """Fills every None field from the env's preset (target entropy needs action_size)."""
+        preset = self.preset
+        updates = {}
+        if self.total_steps is None:
+            updates["total_steps"] = preset.total_steps if preset else DEFAULT_TOTAL_STEPS
+        if self.beta is None:
+            updates["beta"] = preset.beta if preset else DEFAULT_BETA
+        if self.dropout is None:
+            updates["dropout"] = preset.dropout if preset else DEFAULT_DROPOUT
+        if self.target_entropy is None:
+            if preset is not None:
+                updates["target_entropy"] = preset.target_entropy
+            elif action_size is not None:
+                updates["target_entropy"] = -float(action_size)
+        return dataclasses.replace(self, **updates)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Config":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown config fields: {', '.join(unknown)}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+
+def field_docs() -> dict:
+    """Field name -> its docstring (the string literal under it), for --help."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(Config))
+    docs, body = {}, tree.body[0].body
+    for node, nxt in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(getattr(nxt, "value", None), ast.Constant)
+        ):
+            docs[node.target.id] = nxt.value.value
+    return docs
+
+
+def validate(cfg: Config) -> None:
+    """Raises ConfigError (one line) on the first bad setting of a resolved config."""
+    if cfg.algo not in ALGORITHMS:
+        raise ConfigError(f"unknown algo '{cfg.algo}'; accepted: {', '.join(ALGORITHMS)}")
+    for name in ("num_envs", "utd", "total_steps", "buffer_size", "batch_size", "eval_every",
+                 "eval_episodes", "episode_length", "chunk_steps"):
+        value = getattr(cfg, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ConfigError(f"--{name} must be a positive integer, got {value!r}")
+    if not isinstance(cfg.start_steps, int) or cfg.start_steps < 0:
+        raise ConfigError(f"--start_steps must be a non-negative integer, got {cfg.start_steps!r}")
+    if cfg.total_steps < cfg.start_steps:
+        raise ConfigError(
+            f"--total_steps ({cfg.total_steps}) is below --start_steps ({cfg.start_steps}): "
+            "no update would ever run; raise total_steps or lower start_steps"
+        )
+    if cfg.seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {cfg.seed}")
+    if not cfg.beta >= 0 or not math.isfinite(cfg.beta):
+        raise ConfigError(f"--beta must be a finite number >= 0, got {cfg.beta}")
+    if not 0.0 <= cfg.dropout < 1.0:
+        raise ConfigError(f"--dropout must be in [0, 1), got {cfg.dropout}")
+    if not 0.0 <= cfg.gamma < 1.0:
+        raise ConfigError(f"--gamma must be in [0, 1), got {cfg.gamma}")
+    if not 0.0 <= cfg.polyak < 1.0:
+        raise ConfigError(f"--polyak must be in [0, 1), got {cfg.polyak}")
+    for name in ("critic_lr", "actor_lr", "alpha_lr", "init_alpha"):
+        value = getattr(cfg, name)
+        if not (value > 0 and math.isfinite(value)):
+            raise ConfigError(f"--{name} must be a finite number > 0, got {value}")
+    if cfg.target_entropy is not None and not math.isfinite(cfg.target_entropy):
+        raise ConfigError(f"--target_entropy must be finite, got {cfg.target_entropy}")
+    if not cfg.hidden or any((not isinstance(w, int)) or w <= 0 for w in cfg.hidden):
+        raise ConfigError(f"--hidden must be positive layer widths, got {cfg.hidden}")

@@ -1,0 +1,129 @@
+"""The fused training loop: act, env step, buffer insert and updates in one scan.
+
+``make_chunk(cfg, env, agent)`` returns ``chunk(loop_state) -> (loop_state,
+metrics)``, a pure function that runs ``cfg.steps_per_chunk`` vector steps with
+``jax.lax.scan``. One vector step:
+
+1. acts in all ``num_envs`` envs (uniform random actions while fewer than
+   ``start_steps`` transitions have been collected, else the policy with dropout),
+2. steps them, storing (s, a, r, true s', terminated) in the replay buffer,
+3. runs ``num_envs * utd`` gradient updates, once ``start_steps`` transitions
+   are in the buffer, so updates per transition equal ``utd`` whatever num_envs.
+
+Vector steps past ``total_steps`` are skipped, so the last chunk stops on time
+with the same compiled program. Jit ``chunk`` once and call it chunk after chunk.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from stac_brax import replay_buffer
+from stac_brax.replay_buffer import ReplayBuffer, Transition
+from stac_brax.stac import UPDATE_METRICS, Agent, STACHyperparams, TrainState
+
+
+@flax.struct.dataclass
+class LoopState:
+    """The whole state of a training run, a pytree (vmappable over seeds)."""
+
+    env_state: object  # batched env State, leading axis num_envs
+    buffer: ReplayBuffer
+    train: TrainState
+    hparams: STACHyperparams
+    key: jax.Array
+    env_steps: jax.Array  # int32 (), transitions collected so far
+
+
+def init_loop_state(cfg, env, agent: Agent, key) -> LoopState:
+    """Fresh envs, empty buffer of ``cfg.buffer_capacity`` rows, fresh networks."""
+    k_env, k_agent, k_loop = jax.random.split(key, 3)
+    env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
+    buffer = replay_buffer.init(cfg.buffer_capacity, env.observation_size, env.action_size)
+    return LoopState(
+        env_state=env_state,
+        buffer=buffer,
+        train=agent.init(k_agent),
+        hparams=agent.hparams,
+        key=k_loop,
+        env_steps=jnp.zeros((), jnp.int32),
+    )
+
+
+CHUNK_METRICS = UPDATE_METRICS + ("updates", "episodes", "train_return", "train_length")
+
+
+def make_chunk(cfg, env, agent: Agent):
+    """Builds ``chunk(loop_state) -> (loop_state, metrics)`` (see module docstring).
+
+    metrics: the update metrics averaged over the chunk's updates, ``updates``
+    (number run), ``episodes`` (training episodes finished) and their mean
+    ``train_return`` / ``train_length`` (0 where none finished).
+    """
+    num_envs, action_size = cfg.num_envs, env.action_size
+    updates_per_step = cfg.num_envs * cfg.utd
+    step_env = jax.vmap(env.step)
+
+    def run_updates(train: TrainState, buffer: ReplayBuffer, hparams, key):
+        def one_update(train, key):
+            k_sample, k_update = jax.random.split(key)
+            batch = replay_buffer.sample(buffer, k_sample, cfg.batch_size)
+            return agent.update(train, batch, k_update, hparams)
+
+        train, metrics = jax.lax.scan(one_update, train, jax.random.split(key, updates_per_step))
+        return train, jax.tree_util.tree_map(jnp.sum, metrics)
+
+    def skip_updates(train, buffer, hparams, key):
+        return train, {name: jnp.zeros((), jnp.float32) for name in UPDATE_METRICS}
+
+    def vector_step(ls: LoopState):
+        key, k_act, k_random, k_update = jax.random.split(ls.key, 4)
+        obs = ls.env_state.obs
+        warming_up = ls.env_steps < cfg.start_steps
+        random_action = jax.random.uniform(k_random, (num_envs, action_size), minval=-1.0, maxval=1.0)
+        policy_action = agent.act(ls.train, obs, k_act)
+        action = jnp.where(warming_up, random_action, policy_action)
+
+        env_state = step_env(ls.env_state, action)
+        info = env_state.info
+        buffer = replay_buffer.insert(
+            ls.buffer,
+            Transition(obs=obs, action=action, reward=env_state.reward,
+                       next_obs=info["next_obs"], terminated=info["terminated"]),
+        )
+        env_steps = ls.env_steps + num_envs
+        do_update = env_steps >= cfg.start_steps
+        train, update_sums = jax.lax.cond(
+            do_update, run_updates, skip_updates, ls.train, buffer, ls.hparams, k_update
+        )
+        done = env_state.done
+        stats = dict(update_sums)
+        stats["updates"] = jnp.where(do_update, updates_per_step, 0).astype(jnp.float32)
+        stats["episodes"] = jnp.sum(done)
+        stats["train_return"] = jnp.sum(done * info["last_return"])
+        stats["train_length"] = jnp.sum(done * info["last_length"])
+        new_ls = ls.replace(env_state=env_state, buffer=buffer, train=train, key=key, env_steps=env_steps)
+        return new_ls, stats
+
+    def idle_step(ls: LoopState):
+        zeros = {name: jnp.zeros((), jnp.float32) for name in CHUNK_METRICS}
+        return ls, zeros
+
+    def scan_body(ls: LoopState, _):
+        return jax.lax.cond(ls.env_steps < cfg.total_steps, vector_step, idle_step, ls)
+
+    def chunk(ls: LoopState):
+        ls, stats = jax.lax.scan(scan_body, ls, None, length=cfg.steps_per_chunk)
+        sums = jax.tree_util.tree_map(jnp.sum, stats)
+        updates = jnp.maximum(sums["updates"], 1.0)
+        episodes = jnp.maximum(sums["episodes"], 1.0)
+        metrics = {name: sums[name] / updates for name in UPDATE_METRICS}
+        metrics["updates"] = sums["updates"]
+        metrics["episodes"] = sums["episodes"]
+        metrics["train_return"] = sums["train_return"] / episodes
+        metrics["train_length"] = sums["train_length"] / episodes
+        return ls, metrics
+
+    return chunk

@@ -1,0 +1,104 @@
+"""Networks of the paper's Appendix D (Figures 17-18).
+
+Both nets share the hidden block [Linear(width), Dropout, LayerNorm, ReLU] x depth.
+Dropout is Monte-Carlo dropout: it stays on whenever ``deterministic=False``,
+which is every training phase (acting, TD target, critic and policy updates).
+Pass ``rngs={"dropout": key}`` to ``apply`` when dropout is on.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+# A floor keeps the NLL finite when the critic becomes very confident; it is
+# far below any return scale, so it only matters numerically.
+SIGMA_FLOOR = 1e-4
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+class HiddenBlock(nn.Module):
+    """[Dense(width), Dropout(rate), LayerNorm, ReLU] for each width."""
+
+    widths: Sequence[int]
+    dropout_rate: float
+    use_layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
+        for width in self.widths:
+            x = nn.Dense(width)(x)
+            x = nn.Dropout(self.dropout_rate)(x, deterministic=deterministic)
+            if self.use_layer_norm:
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
+        return x
+
+
+class GaussianCritic(nn.Module):
+    """Q(s, a) -> N(mu, sigma^2).
+
+    Inputs obs (..., obs_dim) and action (..., act_dim); returns mu (...,) and
+    sigma (...,) with sigma = softplus(raw) + SIGMA_FLOOR.
+    """
+
+    widths: Sequence[int] = (256, 256)
+    dropout_rate: float = 0.01
+    use_layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, obs, action, deterministic: bool = False):
+        x = jnp.concatenate([obs, action], axis=-1)
+        x = HiddenBlock(self.widths, self.dropout_rate, self.use_layer_norm)(x, deterministic)
+        out = nn.Dense(2)(x)
+        mu = out[..., 0]
+        sigma = nn.softplus(out[..., 1]) + SIGMA_FLOOR
+        return mu, sigma
+
+
+class TanhGaussianPolicy(nn.Module):
+    """pi(a|s) = tanh_# N(mean(s), std(s)^2), actions in [-1, 1]^act_dim.
+
+    Returns the pre-tanh mean and log-std, each (..., act_dim).
+    """
+
+    action_size: int
+    widths: Sequence[int] = (256, 256)
+    dropout_rate: float = 0.01
+    use_layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, obs, deterministic: bool = False):
+        x = HiddenBlock(self.widths, self.dropout_rate, self.use_layer_norm)(obs, deterministic)
+        out = nn.Dense(2 * self.action_size)(x)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        log_std = jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std
+
+
+def tanh_gaussian_sample(mean, log_std, key):
+    """Reparameterised sample of tanh_# N(mean, exp(log_std)^2) and its log-prob.
+
+    Args:
+      mean, log_std: (..., act_dim) pre-tanh Gaussian parameters.
+      key: PRNG key.
+    Returns:
+      action (..., act_dim) in (-1, 1) and log_prob (...,).
+    """
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    return jnp.tanh(u), tanh_gaussian_log_prob_pre_tanh(u, mean, log_std)
+
+
+def tanh_gaussian_log_prob_pre_tanh(u, mean, log_std):
+    """log pi(tanh(u)) for the tanh-squashed Gaussian, summed over the last axis.
+
+    Uses log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), which stays finite
+    where tanh(u) rounds to +-1.
+    """
+    z = (u - mean) * jnp.exp(-log_std)
+    gaussian = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+    log_det = 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.sum(gaussian - log_det, axis=-1)

@@ -1,0 +1,227 @@
+"""Stochastic Actor-Critic (paper section 5, Algorithm 1), as pure functions.
+
+One distributional critic Q(s,a) = N(mu, sigma^2) trained by Gaussian NLL on a
+beta-pessimistic TD target; a tanh-Gaussian policy maximising
+mu - beta*sigma + entropy; a learned temperature; a Polyak-averaged target
+critic. Monte-Carlo dropout is on in every forward pass of training: TD target
+(unless ``target_dropout`` is off), critic update and policy update.
+
+``make_stac(cfg, obs_size, action_size)`` returns an :class:`Agent`: pure
+``init``/``act``/``update``/``critic_value`` closures over the static parts
+(network shapes, optimisers). Hyperparameters that a sweep may vary (gamma,
+beta, polyak, target entropy) travel as the traced pytree :class:`STACHyperparams`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from stac_brax.networks import (
+    GaussianCritic,
+    TanhGaussianPolicy,
+    tanh_gaussian_log_prob_pre_tanh,
+    tanh_gaussian_sample,
+)
+from stac_brax.replay_buffer import Transition
+
+
+@flax.struct.dataclass
+class STACHyperparams:
+    """Traced hyperparameters of the update (scalars, or arrays when vmapped)."""
+
+    gamma: jax.Array
+    beta: jax.Array
+    polyak: jax.Array
+    target_entropy: jax.Array
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything the update changes: parameters, optimiser states, temperature."""
+
+    actor_params: dict
+    critic_params: dict
+    target_critic_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    log_alpha: jax.Array  # ()
+    num_updates: jax.Array  # int32 ()
+
+
+class Agent(NamedTuple):
+    """Pure functions of one algorithm; ``hparams`` is their default hyperparameters."""
+
+    init: Callable  # key -> TrainState
+    act: Callable  # (TrainState, obs (n, obs_dim), key, deterministic) -> action (n, act_dim)
+    update: Callable  # (TrainState, Transition (b, ...), key, hparams) -> (TrainState, metrics)
+    critic_value: Callable  # (TrainState, obs, action) -> (mu, sigma), dropout off
+    log_prob: Callable  # (TrainState, obs, action) -> log pi(action|obs), dropout off
+    hparams: STACHyperparams
+
+
+# -- the paper's equations, unit-tested on their own ---------------------------
+
+def gaussian_nll(mu: jax.Array, sigma: jax.Array, target: jax.Array) -> jax.Array:
+    """Eq. 17: mean over the batch of -log N(target | mu, sigma^2)."""
+    return jnp.mean(0.5 * jnp.log(2.0 * jnp.pi) + jnp.log(sigma) + 0.5 * jnp.square((target - mu) / sigma))
+
+
+def pessimistic_td_target(reward, terminated, next_mu, next_sigma, next_log_prob, gamma, beta, alpha):
+    """Eq. 15: r + gamma (1 - terminated) (mu' - beta sigma' - alpha log pi(a'|s')).
+
+    Only true termination zeroes the bootstrap; a time-limit truncation is
+    stored with terminated = 0 and bootstraps like any other step.
+    All array arguments are (batch,).
+    """
+    soft_next_value = next_mu - beta * next_sigma - alpha * next_log_prob
+    return reward + gamma * (1.0 - terminated) * soft_next_value
+
+
+def policy_objective(log_prob, mu, sigma, beta, alpha):
+    """Eq. 18 as a loss to minimise: mean of alpha log pi(a|s) - (mu - beta sigma)."""
+    return jnp.mean(alpha * log_prob - (mu - beta * sigma))
+
+
+def temperature_loss(log_alpha, log_prob, target_entropy):
+    """Eq. 19: alpha * (entropy estimate - target entropy), gradient to log alpha only."""
+    return jnp.exp(log_alpha) * jnp.mean(-jax.lax.stop_gradient(log_prob) - target_entropy)
+
+
+def polyak_update(target_params, params, polyak):
+    """theta_bar <- rho theta_bar + (1 - rho) theta, leaf by leaf."""
+    return jax.tree_util.tree_map(lambda t, p: polyak * t + (1.0 - polyak) * p, target_params, params)
+
+
+# -- the agent -----------------------------------------------------------------
+
+def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
+    """Builds STAC for a resolved :class:`stac_brax.config.Config`."""
+    hidden = tuple(cfg.hidden)
+    policy = TanhGaussianPolicy(action_size=action_size, widths=hidden, dropout_rate=cfg.dropout)
+    critic = GaussianCritic(widths=hidden, dropout_rate=cfg.dropout)
+    actor_opt = optax.adam(cfg.actor_lr)
+    critic_opt = optax.adam(cfg.critic_lr)
+    alpha_opt = optax.adam(cfg.alpha_lr)
+    target_deterministic = not cfg.target_dropout
+
+    def init(key) -> TrainState:
+        k_actor, k_critic = jax.random.split(key)
+        obs = jnp.zeros((1, obs_size), jnp.float32)
+        action = jnp.zeros((1, action_size), jnp.float32)
+        actor_params = policy.init(k_actor, obs, deterministic=True)
+        critic_params = critic.init(k_critic, obs, action, deterministic=True)
+        log_alpha = jnp.log(jnp.asarray(cfg.init_alpha, jnp.float32))
+        return TrainState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=critic_params,
+            actor_opt_state=actor_opt.init(actor_params),
+            critic_opt_state=critic_opt.init(critic_params),
+            alpha_opt_state=alpha_opt.init(log_alpha),
+            log_alpha=log_alpha,
+            num_updates=jnp.zeros((), jnp.int32),
+        )
+
+    def sample_action(actor_params, obs, key):
+        k_drop, k_noise = jax.random.split(key)
+        mean, log_std = policy.apply(actor_params, obs, deterministic=False, rngs={"dropout": k_drop})
+        return tanh_gaussian_sample(mean, log_std, k_noise)
+
+    def act(state: TrainState, obs, key, deterministic: bool = False):
+        if deterministic:
+            mean, _ = policy.apply(state.actor_params, obs, deterministic=True)
+            return jnp.tanh(mean)
+        return sample_action(state.actor_params, obs, key)[0]
+
+    def critic_value(state: TrainState, obs, action):
+        return critic.apply(state.critic_params, obs, action, deterministic=True)
+
+    def log_prob(state: TrainState, obs, action):
+        mean, log_std = policy.apply(state.actor_params, obs, deterministic=True)
+        # Clip so that a deterministic tanh(mean) that rounded to +-1 stays finite.
+        u = jnp.arctanh(jnp.clip(action, -1.0 + 1e-6, 1.0 - 1e-6))
+        return tanh_gaussian_log_prob_pre_tanh(u, mean, log_std)
+
+    def update(state: TrainState, batch: Transition, key, hp: STACHyperparams):
+        k_next, k_target, k_critic, k_actor, k_actor_critic = jax.random.split(key, 5)
+        alpha = jnp.exp(state.log_alpha)
+
+        # TD target from the lagged critic at a' ~ pi(.|s').
+        next_action, next_log_prob = sample_action(state.actor_params, batch.next_obs, k_next)
+        next_mu, next_sigma = critic.apply(
+            state.target_critic_params, batch.next_obs, next_action,
+            deterministic=target_deterministic, rngs={"dropout": k_target},
+        )
+        target = jax.lax.stop_gradient(pessimistic_td_target(
+            batch.reward, batch.terminated, next_mu, next_sigma, next_log_prob, hp.gamma, hp.beta, alpha
+        ))
+
+        def critic_loss_fn(params):
+            mu, sigma = critic.apply(params, batch.obs, batch.action, deterministic=False,
+                                     rngs={"dropout": k_critic})
+            return gaussian_nll(mu, sigma, target), (mu, sigma)
+
+        (critic_loss, (mu, sigma)), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+            state.critic_params
+        )
+        critic_updates, critic_opt_state = critic_opt.update(critic_grads, state.critic_opt_state)
+        critic_params = optax.apply_updates(state.critic_params, critic_updates)
+
+        # Policy improvement against the freshly updated critic (Algorithm 1 order).
+        def actor_loss_fn(params):
+            action, log_prob_ = sample_action(params, batch.obs, k_actor)
+            q_mu, q_sigma = critic.apply(critic_params, batch.obs, action, deterministic=False,
+                                         rngs={"dropout": k_actor_critic})
+            return policy_objective(log_prob_, q_mu, q_sigma, hp.beta, alpha), log_prob_
+
+        (actor_loss, log_prob_), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
+            state.actor_params
+        )
+        actor_updates, actor_opt_state = actor_opt.update(actor_grads, state.actor_opt_state)
+        actor_params = optax.apply_updates(state.actor_params, actor_updates)
+
+        alpha_loss, alpha_grad = jax.value_and_grad(temperature_loss)(
+            state.log_alpha, log_prob_, hp.target_entropy
+        )
+        alpha_updates, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
+        log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
+
+        new_state = TrainState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=polyak_update(state.target_critic_params, critic_params, hp.polyak),
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=alpha_opt_state,
+            log_alpha=log_alpha,
+            num_updates=state.num_updates + 1,
+        )
+        metrics = {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "alpha_loss": alpha_loss,
+            "mu": jnp.mean(mu),
+            "sigma": jnp.mean(sigma),
+            "td_target": jnp.mean(target),
+            "entropy": -jnp.mean(log_prob_),
+            "alpha": alpha,
+        }
+        return new_state, metrics
+
+    hparams = STACHyperparams(
+        gamma=jnp.asarray(cfg.gamma, jnp.float32),
+        beta=jnp.asarray(cfg.beta, jnp.float32),
+        polyak=jnp.asarray(cfg.polyak, jnp.float32),
+        target_entropy=jnp.asarray(cfg.target_entropy, jnp.float32),
+    )
+    return Agent(init=init, act=act, update=update, critic_value=critic_value, log_prob=log_prob,
+                 hparams=hparams)
+
+
+UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mu", "sigma", "td_target", "entropy", "alpha")
