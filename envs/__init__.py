@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
+import sys
+import warnings
 
 # mujoco.mjx prints "Failed to import warp" (its optional GPU backend) on every
 # first import on a CPU machine; it is noise for our users, so import it quietly.
@@ -60,8 +63,26 @@ def make(name: str, episode_length: int = 1000, backend: str = "mjx", **kwargs):
       **kwargs: passed to the env constructor.
     """
     name = canonical_name(name)
-    env = _brax.get_environment(name, backend=backend, **kwargs)
+    with _quiet_construction():
+        env = _brax.get_environment(name, backend=backend, **kwargs)
     return EpisodeWrapper(env, episode_length=episode_length)
+
+
+@contextlib.contextmanager
+def _quiet_construction():
+    """Silences model-loading chatter: Brax's unmaintained-backend UserWarning and
+    MuJoCo's compiler deprecation notes, which the C library writes straight to
+    the stderr file descriptor. Errors still surface as Python exceptions."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull, warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 __all__ = ["PAPER_TASKS", "EpisodeWrapper", "available", "canonical_name", "make"]

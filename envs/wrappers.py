@@ -37,6 +37,16 @@ class EpisodeWrapper(Wrapper):
         if episode_length <= 0:
             raise ValueError(f"episode_length must be positive, got {episode_length}")
         self.episode_length = int(episode_length)
+        self._observation_size = None
+
+    @property
+    def observation_size(self) -> int:
+        # Brax computes this by running reset op by op (~17 s for an MJX model on
+        # CPU); an abstract trace gives the same shape in a fraction of that.
+        if self._observation_size is None:
+            obs = jax.eval_shape(self.env.reset, jax.random.key(0)).obs
+            self._observation_size = int(obs.shape[-1])
+        return self._observation_size
 
     def reset(self, rng: jax.Array) -> State:
         rng, reset_rng = jax.random.split(rng)

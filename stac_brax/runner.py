@@ -76,27 +76,48 @@ class RunResult(NamedTuple):
     loop_state: object
 
 
+class Compiled(NamedTuple):
+    """The run's three compiled programs; each is compiled once and reused."""
+
+    init: object  # key -> LoopState
+    chunk: object  # LoopState -> (LoopState, metrics); donates its argument
+    evaluate: object  # (TrainState, key, hparams) -> metrics
+    seconds: float  # compile time of all three
+
+
+def compile_run(setup: Setup) -> Compiled:
+    """Traces and compiles init, chunk and evaluate for ``setup`` (shapes are static)."""
+    cfg, env, agent = setup
+    t0 = time.perf_counter()
+    key = jax.random.key(0)
+    init_fn = jax.jit(lambda k: init_loop_state(cfg, env, agent, k))
+    init = init_fn.lower(key).compile()
+    state_shape = jax.eval_shape(init_fn, key)
+    chunk = jax.jit(make_chunk(cfg, env, agent), donate_argnums=0).lower(state_shape).compile()
+    evaluate = jax.jit(make_evaluate(cfg, env, agent)).lower(
+        state_shape.train, key, state_shape.hparams).compile()
+    return Compiled(init, chunk, evaluate, time.perf_counter() - t0)
+
+
 def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: Optional[Setup] = None,
-          write: bool = True) -> RunResult:
+          compiled: Optional[Compiled] = None, write: bool = True) -> RunResult:
     """Trains ``cfg`` and writes its run directory; returns rows, summary and final state.
 
-    ``setup`` lets callers (tests, notebooks) reuse a prepared env and agent.
-    ``write=False`` keeps everything in memory (no run directory).
+    ``setup`` and ``compiled`` let callers (tests, notebooks) reuse a prepared
+    env and agent and their compiled programs across runs; ``cfg.seed`` is then
+    the only thing that changes. ``write=False`` writes no run directory.
     """
-    setup = setup or prepare(cfg)
-    cfg, env, agent = setup
     run_dir = Path(out or cfg.out or run_io.default_run_dir(cfg))
     if write:
-        run_io.check_writable(run_dir)
+        run_io.check_writable(run_dir)  # before anything slow, so a typo costs nothing
+    setup = setup or prepare(cfg)
+    cfg = dataclasses.replace(setup.cfg, seed=cfg.seed)
+    compiled = compiled or compile_run(setup)
+    chunk, evaluate = compiled.chunk, compiled.evaluate
 
-    t0 = time.perf_counter()
     key = jax.random.key(cfg.seed)
     k_init, k_eval = jax.random.split(key)
-    loop_state = jax.jit(lambda k: init_loop_state(cfg, env, agent, k))(k_init)
-    chunk = jax.jit(make_chunk(cfg, env, agent), donate_argnums=0).lower(loop_state).compile()
-    evaluate_fn = make_evaluate(cfg, env, agent)
-    evaluate = jax.jit(evaluate_fn).lower(loop_state.train, k_eval, loop_state.hparams).compile()
-    compile_seconds = time.perf_counter() - t0
+    loop_state = compiled.init(k_init)
 
     if write:
         run_dir.mkdir(parents=True)
@@ -139,7 +160,7 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         "final_eval_return": rows[-1]["eval_return"],
         "final_eval_return_std": rows[-1]["eval_return_std"],
         "mean_eval_return": float(np.mean([r["eval_return"] for r in rows])),
-        "compile_seconds": round(compile_seconds, 2),
+        "compile_seconds": round(compiled.seconds, 2),
         "train_seconds": round(train_seconds, 2),
         "eval_seconds": round(eval_seconds, 2),
         "eval_fraction": round(eval_seconds / max(total_seconds, 1e-9), 4),

@@ -62,6 +62,7 @@ class Agent(NamedTuple):
     update: Callable  # (TrainState, Transition (b, ...), key, hparams) -> (TrainState, metrics)
     critic_value: Callable  # (TrainState, obs, action) -> (mu, sigma), dropout off
     log_prob: Callable  # (TrainState, obs, action) -> log pi(action|obs), dropout off
+    td_target: Callable  # (TrainState, Transition, next_action_key, dropout_key, hparams) -> (b,)
     hparams: STACHyperparams
 
 
@@ -148,19 +149,21 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         u = jnp.arctanh(jnp.clip(action, -1.0 + 1e-6, 1.0 - 1e-6))
         return tanh_gaussian_log_prob_pre_tanh(u, mean, log_std)
 
+    def td_target(state: TrainState, batch: Transition, next_action_key, target_dropout_key, hp):
+        """Eq. 15 for a batch (b,): the lagged critic at a' ~ pi(.|s'), gradient stopped."""
+        next_action, next_log_prob = sample_action(state.actor_params, batch.next_obs, next_action_key)
+        next_mu, next_sigma = critic.apply(
+            state.target_critic_params, batch.next_obs, next_action,
+            deterministic=target_deterministic, rngs={"dropout": target_dropout_key},
+        )
+        target = pessimistic_td_target(batch.reward, batch.terminated, next_mu, next_sigma, next_log_prob,
+                                       hp.gamma, hp.beta, jnp.exp(state.log_alpha))
+        return jax.lax.stop_gradient(target)
+
     def update(state: TrainState, batch: Transition, key, hp: STACHyperparams):
         k_next, k_target, k_critic, k_actor, k_actor_critic = jax.random.split(key, 5)
         alpha = jnp.exp(state.log_alpha)
-
-        # TD target from the lagged critic at a' ~ pi(.|s').
-        next_action, next_log_prob = sample_action(state.actor_params, batch.next_obs, k_next)
-        next_mu, next_sigma = critic.apply(
-            state.target_critic_params, batch.next_obs, next_action,
-            deterministic=target_deterministic, rngs={"dropout": k_target},
-        )
-        target = jax.lax.stop_gradient(pessimistic_td_target(
-            batch.reward, batch.terminated, next_mu, next_sigma, next_log_prob, hp.gamma, hp.beta, alpha
-        ))
+        target = td_target(state, batch, k_next, k_target, hp)
 
         def critic_loss_fn(params):
             mu, sigma = critic.apply(params, batch.obs, batch.action, deterministic=False,
@@ -221,7 +224,7 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         target_entropy=jnp.asarray(cfg.target_entropy, jnp.float32),
     )
     return Agent(init=init, act=act, update=update, critic_value=critic_value, log_prob=log_prob,
-                 hparams=hparams)
+                 td_target=td_target, hparams=hparams)
 
 
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mu", "sigma", "td_target", "entropy", "alpha")

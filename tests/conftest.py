@@ -1,0 +1,39 @@
+"""Shared fixtures. Compiled programs are module- or session-scoped: compiling
+is the slow part of every JAX test on a 2-core machine."""
+
+import os
+import tempfile
+
+import jax
+import pytest
+
+# Reuse XLA executables across test processes and reruns (the subprocess
+# smoke test compiles the same programs as the in-process tests).
+jax.config.update("jax_compilation_cache_dir", os.path.join(tempfile.gettempdir(), "stac_brax_test_jax_cache"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+from stac_brax.config import Config  # noqa: E402
+
+# A small task that STAC learns in a few thousand transitions.
+TINY = Config(
+    env="inverted_pendulum",
+    num_envs=4,
+    utd=1,
+    total_steps=3000,
+    start_steps=500,
+    buffer_size=10_000,
+    batch_size=64,
+    eval_every=1000,
+    eval_episodes=4,
+    hidden=(32, 32),
+    dropout=0.01,
+    beta=0.5,
+    target_entropy=-1.0,
+    episode_length=200,
+    chunk_steps=200,
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg():
+    return TINY

@@ -1,0 +1,79 @@
+"""train.py as a user runs it: bad input fails fast in one line; a tiny run writes its directory."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import pytest
+
+from tests.conftest import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args, timeout=600):
+    # Share the in-process tests' compilation cache, so the same programs compile once.
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "nope"], "unknown env 'nope'; accepted:"),
+        (["--algo", "ppo"], "unknown algo 'ppo'; accepted: stac"),
+        (["--num_envs", "0"], "--num_envs must be a positive integer"),
+        (["--num_envs", "abc"], "invalid int value: 'abc'"),
+        (["--batch_size", "-3"], "--batch_size must be a positive integer"),
+        (["--beta", "-0.1"], "--beta must be a finite number >= 0"),
+        (["--dropout", "1.0"], "--dropout must be in [0, 1)"),
+        (["--gamma", "1.5"], "--gamma must be in [0, 1)"),
+        (["--critic_lr", "0"], "--critic_lr must be a finite number > 0"),
+        (["--total_steps", "100"], "--total_steps (100) is below --start_steps (10000)"),
+        (["--buffer_size", str(10**12), "--total_steps", str(10**12)], "needs"),
+        (["--no_such_flag", "1"], "unrecognized arguments: --no_such_flag"),
+        (["--out", "{tmp}/a_file/run"], "cannot be created"),
+    ],
+)
+def test_bad_input_is_one_line_nonzero_no_traceback(args, message, tmp_path):
+    (tmp_path / "a_file").write_text("not a directory")
+    result = run_cli(*[a.format(tmp=tmp_path) for a in args], timeout=120)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_existing_out_dir_is_refused_and_left_untouched(tmp_path):
+    (tmp_path / "keep.txt").write_text("mine")
+    result = run_cli("--out", str(tmp_path), timeout=120)
+    assert result.returncode == 2 and "already exists" in result.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+
+
+def test_help_documents_every_flag():
+    result = run_cli("--help", timeout=60)
+    assert result.returncode == 0
+    for flag in ("--env", "--algo", "--num_envs", "--utd", "--total_steps", "--start_steps", "--buffer_size",
+                 "--batch_size", "--eval_every", "--eval_episodes", "--seed", "--beta", "--dropout",
+                 "--target_entropy", "--out"):
+        assert flag in result.stdout, flag
+
+
+def test_tiny_training_run_writes_run_directory(tmp_path):
+    # TINY's settings, so that the programs compiled by test_training are cache hits.
+    out = tmp_path / "run"
+    flags = ["env", "num_envs", "total_steps", "start_steps", "buffer_size", "batch_size", "eval_every",
+             "eval_episodes", "dropout", "beta", "target_entropy", "episode_length", "chunk_steps"]
+    args = [x for f in flags for x in (f"--{f}", str(getattr(TINY, f)))]
+    args += ["--hidden", ",".join(map(str, TINY.hidden)), "--out", str(out), "--no_progress"]
+    result = run_cli(*args)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.msgpack", "learning_curve.png"):
+        assert (out / name).is_file(), name
+    evals = TINY.total_steps // TINY.eval_every
+    assert len((out / "metrics.csv").read_text().strip().splitlines()) == 1 + evals
