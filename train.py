@@ -29,9 +29,11 @@ def _widths(text: str) -> tuple:
     return widths
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(explicit_only: bool = False) -> argparse.ArgumentParser:
+    """The CLI; with ``explicit_only`` parsing yields only the flags actually given."""
     parser = _OneLineParser(
         prog="train.py",
+        argument_default=argparse.SUPPRESS if explicit_only else None,
         description="Train Stochastic Actor-Critic (STAC) on a Brax/MJX env, the whole "
         "rollout-plus-update loop compiled into one JAX program.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -40,28 +42,65 @@ def build_parser() -> argparse.ArgumentParser:
     for f in dataclasses.fields(Config):
         help_text = docs.get(f.name, "")
         if f.name == "hidden":
-            parser.add_argument("--hidden", type=_widths, default=f.default, help=help_text + " (e.g. 256,256)")
+            parser.add_argument("--hidden", type=_widths, help=help_text + " (e.g. 256,256)",
+                                **_default(f.default, explicit_only))
             continue
         kind = f.type if isinstance(f.type, type) else eval(f.type, {"Optional": Optional})
         if get_origin(kind) is not None:  # Optional[X]
             kind = next(a for a in get_args(kind) if a is not type(None))
         if kind is bool:
-            parser.add_argument(f"--{f.name}", action=argparse.BooleanOptionalAction, default=f.default,
-                                help=help_text)
+            parser.add_argument(f"--{f.name}", action=argparse.BooleanOptionalAction, help=help_text,
+                                **_default(f.default, explicit_only))
         else:
-            parser.add_argument(f"--{f.name}", type=kind, default=f.default, help=help_text)
+            parser.add_argument(f"--{f.name}", type=kind, help=help_text, **_default(f.default, explicit_only))
+    parser.add_argument("--resume", metavar="RUN_DIR", help="Continue the interrupted run in RUN_DIR from its "
+                        "last checkpoint, with its stored config (flags given must agree with it).")
+    parser.add_argument("--overwrite", action="store_true", help="Replace an existing --out directory.")
     parser.add_argument("--no_progress", action="store_true", help="Hide the progress bar.")
     return parser
 
 
+def _default(value, explicit_only):
+    return {} if explicit_only else {"default": value}
+
+
+_CLI_ONLY = ("resume", "overwrite", "no_progress")
+
+
+def resume_config(run_dir: str, explicit: dict) -> Config:
+    """The stored config of ``run_dir``; refuses flags that disagree with it."""
+    from stac_brax import run_io
+
+    run_io.check_resumable(run_dir)
+    stored = run_io.load_config(run_dir)
+    for name, value in explicit.items():
+        if name in _CLI_ONLY:
+            continue
+        if name == "env":
+            import envs
+
+            value = envs.canonical_name(value) if value.lower() != stored.env.lower() else stored.env
+        if getattr(stored, name) != value:
+            raise ConfigError(f"--resume {run_dir}: the run has {name}={getattr(stored, name)!r}, "
+                              f"not {value!r}; drop --{name} or start a new run")
+    return stored
+
+
 def main(argv=None) -> int:
     args = vars(build_parser().parse_args(argv))
-    progress = not args.pop("no_progress")
+    resume, overwrite, progress = args.pop("resume"), args.pop("overwrite"), not args.pop("no_progress")
     try:
         from stac_brax import runner
 
-        runner.train(Config(**args), progress=progress)
+        if resume is not None:
+            explicit = vars(build_parser(explicit_only=True).parse_args(argv))
+            runner.train(resume_config(resume, explicit), progress=progress, resume=resume)
+        else:
+            runner.train(Config(**args), progress=progress, overwrite=overwrite)
     except ConfigError as err:
+        print(f"train.py: error: {err}", file=sys.stderr)
+        return 2
+    except ValueError as err:  # e.g. an unknown env name given with --resume
         print(f"train.py: error: {err}", file=sys.stderr)
         return 2
     except FloatingPointError as err:

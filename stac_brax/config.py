@@ -98,6 +98,8 @@ class Config:
     """Time limit in env steps (reaching it is truncation, which still bootstraps)."""
     eval_deterministic: bool = True
     """Evaluate with the policy's mean action and dropout off (else sample, dropout on)."""
+    checkpoint_every: Optional[int] = None
+    """Transitions between resume checkpoints (default: every eval, less often for states over 256 MiB)."""
     chunk_steps: int = 1_000
     """Transitions per compiled chunk between progress-bar updates (rounded up to num_envs)."""
     out: Optional[str] = None
@@ -177,6 +179,8 @@ def validate(cfg: Config) -> None:
         value = getattr(cfg, name)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
             raise ConfigError(f"--{name} must be a positive integer, got {value!r}")
+    if cfg.checkpoint_every is not None and (not isinstance(cfg.checkpoint_every, int) or cfg.checkpoint_every <= 0):
+        raise ConfigError(f"--checkpoint_every must be a positive integer, got {cfg.checkpoint_every!r}")
     if not isinstance(cfg.start_steps, int) or cfg.start_steps < 0:
         raise ConfigError(f"--start_steps must be a non-negative integer, got {cfg.start_steps!r}")
     if cfg.total_steps < cfg.start_steps:

@@ -124,6 +124,11 @@ def make_chunk(cfg, env, agent: Agent):
         metrics["episodes"] = sums["episodes"]
         metrics["train_return"] = sums["train_return"] / episodes
         metrics["train_length"] = sums["train_length"] / episodes
+        # The divergence guard's view of the networks, checked once per chunk.
+        metrics["nonfinite_params"] = sum(
+            jnp.sum(~jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(ls.train)
+            if jnp.issubdtype(x.dtype, jnp.floating)
+        ).astype(jnp.float32)
         return ls, metrics
 
     return chunk

@@ -5,6 +5,7 @@ A run directory holds:
   metrics.csv     one row per evaluation (columns: METRIC_COLUMNS)
   summary.json    final return, throughput, time split, compile times
   checkpoint.msgpack  the final TrainState (flax serialization)
+  resume.msgpack  the whole loop state + progress, for --resume
   learning_curve.png  eval return (+- std over eval episodes) against transitions
 Every file is written to a temporary name and renamed, so a crash never
 leaves a half-written file behind.
@@ -21,6 +22,8 @@ import time
 from pathlib import Path
 
 import flax.serialization
+import jax
+import numpy as np
 
 from stac_brax.config import Config, ConfigError
 
@@ -30,15 +33,30 @@ def default_run_dir(cfg: Config) -> Path:
     return Path("runs") / f"{cfg.env}-{cfg.algo}-seed{cfg.seed}-{stamp}"
 
 
-def check_writable(path: Path) -> None:
-    """Raises ConfigError if ``path`` exists or its nearest existing parent is not writable."""
+def check_writable(path: Path, overwrite: bool = False) -> None:
+    """Raises ConfigError if ``path`` exists (unless ``overwrite``) or cannot be created."""
     if path.exists():
-        raise ConfigError(f"output directory {path} already exists; choose another --out")
+        if not overwrite:
+            raise ConfigError(f"output directory {path} already exists; choose another --out or pass --overwrite")
+        if not path.is_dir():
+            raise ConfigError(f"--out {path} is a file, not a directory")
+        if not os.access(path.parent, os.W_OK | os.X_OK):
+            raise ConfigError(f"output directory {path} cannot be replaced: {path.parent} is not writable")
+        return
     parent = path.parent
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
         raise ConfigError(f"output directory {path} cannot be created: {parent} is not writable")
+
+
+def check_resumable(run_dir: Path) -> None:
+    """Raises ConfigError unless ``run_dir`` is a run directory with a resume checkpoint."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise ConfigError(f"--resume {run_dir}: not a run directory (no config.json)")
+    if not (run_dir / RESUME_FILE).is_file():
+        raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from ({RESUME_FILE} missing)")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -92,7 +110,12 @@ def load_checkpoint(path: Path, template):
 
 
 def load_config(run_dir: Path) -> Config:
-    return Config.from_dict(json.loads((Path(run_dir) / "config.json").read_text()))
+    """The stored Config of a run; ConfigError if config.json is unreadable."""
+    path = Path(run_dir) / "config.json"
+    try:
+        return Config.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError) as err:
+        raise ConfigError(f"{path} is not a readable run config ({type(err).__name__})") from None
 
 
 def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
@@ -118,3 +141,73 @@ def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
+
+
+# -- resumable run state ---------------------------------------------------------
+# The whole LoopState (env states, replay buffer, networks, optimiser states, RNG
+# keys) and the Python-side progress counters travel in ONE file, so a kill at
+# any moment leaves either the previous complete state or the new one.
+
+RESUME_FILE = "resume.msgpack"
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _keys_to_data(tree):
+    return jax.tree_util.tree_map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def save_run_state(path: Path, loop_state, progress: dict) -> None:
+    """Writes ``loop_state`` (any pytree, typed PRNG keys included) and ``progress`` atomically.
+
+    The pytree is stored as its flat list of leaves; the structure comes back
+    from the template given to :func:`load_run_state` (env states hold
+    dataclasses that flax's state-dict serialization does not know).
+    """
+    leaves = jax.device_get(jax.tree_util.tree_leaves(_keys_to_data(loop_state)))
+    payload = {"leaves": {str(i): np.asarray(x) for i, x in enumerate(leaves)}, "progress": progress}
+    atomic_write_bytes(path, flax.serialization.msgpack_serialize(payload))
+
+
+def read_run_state(path: Path) -> dict:
+    """Reads and parses a file of :func:`save_run_state` (before anything is compiled).
+
+    Raises ConfigError if the file is truncated or corrupt.
+    """
+    path = Path(path)
+    try:
+        payload = flax.serialization.msgpack_restore(path.read_bytes())
+        stored = payload["leaves"]
+        leaves = [stored[str(i)] for i in range(len(stored))]
+        progress = dict(payload["progress"])
+    except Exception as err:  # msgpack, KeyError, ValueError: all mean "not a usable checkpoint"
+        raise ConfigError(f"checkpoint {path} is corrupt or truncated ({type(err).__name__}); "
+                          "start a new run or restore the file") from None
+    return {"leaves": leaves, "progress": progress, "path": str(path)}
+
+
+def restore_run_state(payload: dict, template):
+    """``(loop_state, progress)`` from :func:`read_run_state`'s payload, shaped like ``template``.
+
+    Raises ConfigError if the stored arrays do not fit the template's shapes.
+    """
+    raw = payload["leaves"]
+    template_leaves, treedef = jax.tree_util.tree_flatten(template)
+    expected = [np.shape(x) for x in jax.tree_util.tree_leaves(_keys_to_data(template))]
+    if len(raw) != len(expected) or any(np.shape(r) != e for r, e in zip(raw, expected)):
+        raise ConfigError(f"checkpoint {payload['path']} does not match this run's configuration")
+
+    def restore(t, r):
+        if _is_key(t):
+            return jax.random.wrap_key_data(np.asarray(r), impl=jax.random.key_impl(t))
+        return jax.numpy.asarray(r, dtype=t.dtype)
+
+    state = jax.tree_util.tree_unflatten(treedef, [restore(t, r) for t, r in zip(template_leaves, raw)])
+    return state, dict(payload["progress"])
+
+
+def load_run_state(path: Path, template):
+    """:func:`read_run_state` then :func:`restore_run_state`."""
+    return restore_run_state(read_run_state(path), template)

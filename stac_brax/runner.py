@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
 import time
 from pathlib import Path
 from typing import NamedTuple, Optional
@@ -43,15 +44,24 @@ def available_memory_bytes() -> int:
     return int(psutil.virtual_memory().available)
 
 
-def check_memory(cfg: Config, obs_size: int, action_size: int) -> None:
-    """Refuses a replay buffer that would not fit in this machine's free memory."""
-    need = buffer_bytes(cfg.buffer_capacity, obs_size, action_size)
+def check_memory(cfg: Config, env) -> None:
+    """Refuses a replay buffer, env batch or eval batch that would not fit in free memory."""
+    per_env = sum(x.size * x.dtype.itemsize for x in
+                  jax.tree_util.tree_leaves(jax.eval_shape(env.reset, jax.random.key(0))))
+    # Eval keeps per-step reward, log-prob, mu and alive (float32) for every episode.
+    needs = {
+        f"replay buffer of {cfg.buffer_capacity} transitions": buffer_bytes(
+            cfg.buffer_capacity, env.observation_size, env.action_size),
+        f"batch of {cfg.num_envs} training envs": cfg.num_envs * per_env,
+        f"evaluation batch of {cfg.eval_episodes} episodes": cfg.eval_episodes * (
+            2 * per_env + cfg.episode_length * 4 * 4),
+    }
     have = available_memory_bytes()
-    if need > MEMORY_FRACTION * have:
-        raise ConfigError(
-            f"replay buffer of {cfg.buffer_capacity} transitions needs {need / 2**30:.2f} GiB, "
-            f"but only {have / 2**30:.2f} GiB is free; lower --buffer_size"
-        )
+    if sum(needs.values()) > MEMORY_FRACTION * have:
+        what, need = max(needs.items(), key=lambda item: item[1])
+        flag = {"replay": "--buffer_size", "batch": "--num_envs", "evaluation": "--eval_episodes"}[what.split()[0]]
+        raise ConfigError(f"{what} needs {need / 2**30:.2f} GiB, but only {have / 2**30:.2f} GiB is free; "
+                          f"lower {flag}")
 
 
 def prepare(cfg: Config) -> Setup:
@@ -64,7 +74,7 @@ def prepare(cfg: Config) -> Setup:
     env = envs.make(cfg.env, episode_length=cfg.episode_length)
     cfg = cfg.resolved(action_size=env.action_size)
     config_lib.validate(cfg)
-    check_memory(cfg, env.observation_size, env.action_size)
+    check_memory(cfg, env)
     agent = make_stac(cfg, env.observation_size, env.action_size)
     return Setup(cfg, env, agent)
 
@@ -99,61 +109,103 @@ def compile_run(setup: Setup) -> Compiled:
     return Compiled(init, chunk, evaluate, time.perf_counter() - t0)
 
 
+class DivergenceError(FloatingPointError):
+    """A loss, parameter or return became non-finite; the message names it and the step."""
+
+
+# Checkpoints up to this size are written at every evaluation; larger ones less
+# often, so that writing them stays a small share of the run time.
+CHECKPOINT_BYTES_PER_EVAL = 256 * 2**20
+
+
+# Settings that change no compiled program: a reused Setup/Compiled accepts new values.
+HOST_SIDE_FIELDS = ("seed", "checkpoint_every", "out")
+
+
+def default_checkpoint_every(cfg: Config, state_bytes: int) -> int:
+    """Transitions between resume checkpoints: every eval, fewer for big states."""
+    return cfg.eval_every * max(1, math.ceil(state_bytes / CHECKPOINT_BYTES_PER_EVAL))
+
+
 def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: Optional[Setup] = None,
-          compiled: Optional[Compiled] = None, write: bool = True) -> RunResult:
+          compiled: Optional[Compiled] = None, write: bool = True, resume: Optional[str] = None,
+          overwrite: bool = False) -> RunResult:
     """Trains ``cfg`` and writes its run directory; returns rows, summary and final state.
 
     ``setup`` and ``compiled`` let callers (tests, notebooks) reuse a prepared
-    env and agent and their compiled programs across runs; ``cfg.seed`` is then
-    the only thing that changes. ``write=False`` writes no run directory.
+    env and agent and their compiled programs across runs; only the fields in
+    HOST_SIDE_FIELDS (seed, checkpointing, output) are then taken from ``cfg``. ``write=False`` writes no run directory.
+    ``resume`` continues the run in that directory from its last checkpoint
+    (``cfg`` must be the run's stored config); the result equals an
+    uninterrupted run's. ``overwrite`` replaces an existing ``out`` directory.
     """
-    run_dir = Path(out or cfg.out or run_io.default_run_dir(cfg))
-    if write:
-        run_io.check_writable(run_dir)  # before anything slow, so a typo costs nothing
+    if resume is not None:
+        run_dir = Path(resume)
+        run_io.check_resumable(run_dir)
+        saved = run_io.read_run_state(run_dir / run_io.RESUME_FILE)  # a corrupt file fails before compiling
+    else:
+        run_dir = Path(out or cfg.out or run_io.default_run_dir(cfg))
+        if write:
+            run_io.check_writable(run_dir, overwrite=overwrite)  # before anything slow
     setup = setup or prepare(cfg)
-    cfg = dataclasses.replace(setup.cfg, seed=cfg.seed)
+    cfg = dataclasses.replace(setup.cfg, **{name: getattr(cfg, name) for name in HOST_SIDE_FIELDS})
     compiled = compiled or compile_run(setup)
     chunk, evaluate = compiled.chunk, compiled.evaluate
 
     key = jax.random.key(cfg.seed)
     k_init, k_eval = jax.random.split(key)
     loop_state = compiled.init(k_init)
-
-    if write:
+    state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(loop_state))
+    checkpoint_every = cfg.checkpoint_every or default_checkpoint_every(cfg, state_bytes)
+    counters = {"env_steps": 0, "next_eval": cfg.eval_every, "eval_index": 0, "next_checkpoint": checkpoint_every,
+                "train_seconds": 0.0, "eval_seconds": 0.0}
+    rows: list[dict] = []
+    if resume is not None:
+        loop_state, counters = run_io.restore_run_state(saved, loop_state)
+        del saved
+        # Rows written after the checkpoint are recomputed identically below.
+        rows = [r for r in run_io.read_metrics_csv(run_dir / "metrics.csv")
+                if r["env_steps"] <= counters["env_steps"]] if (run_dir / "metrics.csv").exists() else []
+    elif write:
+        if overwrite and run_dir.exists():
+            shutil.rmtree(run_dir)
         run_dir.mkdir(parents=True)
         run_io.write_json(run_dir / "config.json", cfg.to_dict())
 
-    bar = _progress_bar(cfg, progress)
-    rows: list[dict] = []
-    train_seconds = eval_seconds = 0.0
-    env_steps, next_eval = 0, cfg.eval_every
-    eval_index = 0
+    bar = _progress_bar(cfg, progress, initial=counters["env_steps"])
+    env_steps = counters["env_steps"]
     while env_steps < cfg.total_steps:
         t = time.perf_counter()
         loop_state, chunk_metrics = chunk(loop_state)
         chunk_metrics = {k: float(v) for k, v in jax.device_get(chunk_metrics).items()}
         new_steps = int(loop_state.env_steps)
-        train_seconds += time.perf_counter() - t
+        counters["train_seconds"] += time.perf_counter() - t
+        _check_finite(chunk_metrics, new_steps)
         bar.update(new_steps - env_steps)
-        env_steps = new_steps
+        env_steps = counters["env_steps"] = new_steps
 
-        if env_steps >= next_eval or env_steps >= cfg.total_steps:
+        if env_steps >= counters["next_eval"] or env_steps >= cfg.total_steps:
             t = time.perf_counter()
-            eval_key = jax.random.fold_in(k_eval, eval_index)
+            eval_key = jax.random.fold_in(k_eval, counters["eval_index"])
             eval_metrics = {k: float(v) for k, v in
                             jax.device_get(evaluate(loop_state.train, eval_key, loop_state.hparams)).items()}
-            eval_seconds += time.perf_counter() - t
-            eval_index += 1
-            next_eval = (env_steps // cfg.eval_every + 1) * cfg.eval_every
-            row = {"env_steps": env_steps, **eval_metrics, **chunk_metrics,
-                   "train_seconds": round(train_seconds, 3), "eval_seconds": round(eval_seconds, 3)}
-            _check_finite(row, env_steps)
-            rows.append(row)
+            counters["eval_seconds"] += time.perf_counter() - t
+            _check_finite(eval_metrics, env_steps)
+            counters["eval_index"] += 1
+            counters["next_eval"] = (env_steps // cfg.eval_every + 1) * cfg.eval_every
+            chunk_metrics.pop("nonfinite_params")
+            rows.append({"env_steps": env_steps, **eval_metrics, **chunk_metrics,
+                         "train_seconds": round(counters["train_seconds"], 3),
+                         "eval_seconds": round(counters["eval_seconds"], 3)})
             bar.set_postfix(eval_return=f"{eval_metrics['eval_return']:.1f}")
             if write:
                 run_io.write_metrics_csv(run_dir / "metrics.csv", rows)
+        if write and (env_steps >= counters["next_checkpoint"] or env_steps >= cfg.total_steps):
+            counters["next_checkpoint"] = (env_steps // checkpoint_every + 1) * checkpoint_every
+            run_io.save_run_state(run_dir / run_io.RESUME_FILE, loop_state, counters)
     bar.close()
 
+    train_seconds, eval_seconds = counters["train_seconds"], counters["eval_seconds"]
     total_seconds = train_seconds + eval_seconds
     summary = {
         "env_steps": env_steps,
@@ -166,6 +218,7 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         "eval_fraction": round(eval_seconds / max(total_seconds, 1e-9), 4),
         "env_steps_per_second": round(env_steps / max(train_seconds, 1e-9), 1),
         "updates": int(loop_state.train.num_updates),
+        "checkpoint_every": checkpoint_every,
     }
     if write:
         run_io.save_checkpoint(run_dir / "checkpoint.msgpack", loop_state.train)
@@ -182,14 +235,19 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
     return RunResult(run_dir, rows, summary, loop_state)
 
 
-def _check_finite(row: dict, env_steps: int) -> None:
-    for name, value in row.items():
+def _check_finite(metrics: dict, env_steps: int) -> None:
+    """Raises DivergenceError naming the first non-finite metric (or parameters)."""
+    if metrics.get("nonfinite_params", 0.0) != 0.0:
+        raise DivergenceError(f"network parameters became non-finite before {env_steps} transitions; "
+                              "run stopped, last good checkpoint kept")
+    for name, value in metrics.items():
         if not math.isfinite(value):
-            raise FloatingPointError(f"{name} became {value} at {env_steps} transitions; run stopped")
+            raise DivergenceError(f"{name} became {value} before {env_steps} transitions; "
+                                  "run stopped, last good checkpoint kept")
 
 
-def _progress_bar(cfg: Config, enabled: bool):
+def _progress_bar(cfg: Config, enabled: bool, initial: int = 0):
     from tqdm.auto import tqdm
 
-    return tqdm(total=cfg.total_steps, unit="step", unit_scale=True, disable=not enabled,
+    return tqdm(total=cfg.total_steps, initial=initial, unit="step", unit_scale=True, disable=not enabled,
                 desc=f"{cfg.algo} {cfg.env}", dynamic_ncols=True)

@@ -37,3 +37,31 @@ TINY = Config(
 @pytest.fixture(scope="session")
 def tiny_cfg():
     return TINY
+
+
+@pytest.fixture(scope="session")
+def tiny_setup():
+    from stac_brax import runner
+
+    return runner.prepare(TINY)
+
+
+@pytest.fixture(scope="session")
+def tiny_compiled(tiny_setup):
+    from stac_brax import runner
+
+    return runner.compile_run(tiny_setup)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_setup, tiny_compiled, tmp_path_factory):
+    """One uninterrupted TINY run with its run directory, shared by several test modules."""
+    from stac_brax import runner
+
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    return runner.train(TINY, out=str(out), progress=False, setup=tiny_setup, compiled=tiny_compiled)
+
+
+def without_timings(rows):
+    """Metrics rows minus the wall-clock columns, which legitimately differ between runs."""
+    return [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]

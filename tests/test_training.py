@@ -10,23 +10,22 @@ import pytest
 
 from stac_brax import run_io, runner
 from stac_brax.stac import TrainState
-from tests.conftest import TINY
+from tests.conftest import TINY, without_timings
 
 
 @pytest.fixture(scope="module")
-def setup():
-    return runner.prepare(TINY)
+def setup(tiny_setup):
+    return tiny_setup
 
 
 @pytest.fixture(scope="module")
-def compiled(setup):
-    return runner.compile_run(setup)
+def compiled(tiny_compiled):
+    return tiny_compiled
 
 
 @pytest.fixture(scope="module")
-def first_run(setup, compiled, tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "tiny"
-    return runner.train(TINY, out=str(out), progress=False, setup=setup, compiled=compiled)
+def first_run(tiny_run):
+    return tiny_run
 
 
 def _random_policy_return(env, episodes=16, horizon=TINY.episode_length):
@@ -57,7 +56,8 @@ def test_stac_learns_well_above_random(setup, first_run):
 
 def test_run_directory_contents(first_run):
     run_dir = first_run.run_dir
-    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.msgpack", "learning_curve.png"):
+    for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.msgpack", "learning_curve.png",
+                 "resume.msgpack"):
         assert (run_dir / name).is_file(), name
     config = json.loads((run_dir / "config.json").read_text())
     assert config["env"] == "inverted_pendulum" and config["beta"] == 0.5
@@ -81,11 +81,10 @@ def test_checkpoint_restores_the_final_train_state(setup, first_run):
 
 def test_same_seed_same_metrics_other_seed_differs(setup, compiled, first_run):
     again = runner.train(TINY, progress=False, setup=setup, compiled=compiled, write=False)
-    strip = lambda rows: [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]
-    assert strip(again.rows) == strip(first_run.rows)
+    assert without_timings(again.rows) == without_timings(first_run.rows)
     other = runner.train(dataclasses.replace(TINY, seed=1), progress=False, setup=setup, compiled=compiled,
                          write=False)
-    assert strip(other.rows) != strip(first_run.rows)
+    assert without_timings(other.rows) != without_timings(first_run.rows)
 
 
 def test_training_metrics_are_reported(first_run):

@@ -1,0 +1,158 @@
+"""Runs that survive: resume equals an uninterrupted run, kill -9 leaves loadable files,
+the divergence guard stops cleanly, bad resume inputs fail in one line."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from stac_brax import run_io, runner
+from tests.conftest import TINY, without_timings
+from tests.test_cli import ROOT, run_cli
+
+CHECKPOINT_EVERY = 800  # checkpoints at 800, 1600, 2400, 3000; evals at 1000, 2000, 3000
+
+
+def tiny_flags(cfg=TINY, **overrides):
+    values = {f: getattr(cfg, f) for f in ("env", "num_envs", "total_steps", "start_steps", "buffer_size",
+                                          "batch_size", "eval_every", "eval_episodes", "dropout", "beta",
+                                          "target_entropy", "episode_length", "chunk_steps")}
+    values.update(overrides)
+    args = [x for k, v in values.items() for x in (f"--{k}", str(v))]
+    return args + ["--hidden", ",".join(map(str, cfg.hidden))]
+
+
+def test_resume_from_a_mid_run_snapshot_equals_the_uninterrupted_run(tiny_setup, tiny_compiled, tiny_run,
+                                                                       tmp_path, monkeypatch):
+    # Keep the checkpoint written at 1600 transitions: what a kill between the
+    # checkpoints at 1600 and 2400 leaves behind.
+    snapshot = tmp_path / "interrupted"
+    saves = []
+    original = run_io.save_run_state
+
+    def save_and_snapshot(path, loop_state, progress):
+        original(path, loop_state, progress)
+        saves.append(progress["env_steps"])
+        if progress["env_steps"] == 1600:
+            shutil.copytree(Path(path).parent, snapshot)
+
+    monkeypatch.setattr(run_io, "save_run_state", save_and_snapshot)
+    cfg = TINY.__class__(**{**TINY.__dict__, "checkpoint_every": CHECKPOINT_EVERY})
+    full = runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=tiny_setup, compiled=tiny_compiled)
+    monkeypatch.setattr(run_io, "save_run_state", original)
+    assert saves == [800, 1600, 2400, 3000]
+    assert without_timings(full.rows) == without_timings(tiny_run.rows)  # checkpointing changes nothing
+    # The kill came after the eval at 2000 was written: a row newer than the checkpoint.
+    shutil.copy(tmp_path / "full" / "metrics.csv", snapshot / "metrics.csv")
+
+    resumed = runner.train(cfg, progress=False, setup=tiny_setup, compiled=tiny_compiled, resume=str(snapshot))
+    assert without_timings(resumed.rows) == without_timings(tiny_run.rows)
+    final = run_io.read_metrics_csv(snapshot / "metrics.csv")
+    assert [r["env_steps"] for r in final] == [1000, 2000, 3000]  # no duplicated or missing rows
+    for a, b in zip(jax.tree_util.tree_leaves(resumed.loop_state.train),
+                    jax.tree_util.tree_leaves(tiny_run.loop_state.train)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_kill_9_mid_run_leaves_loadable_files_and_resume_completes(tiny_setup, tmp_path):
+    cfg = TINY.__class__(**{**TINY.__dict__, "total_steps": 8000, "eval_every": 2000, "checkpoint_every": 1000})
+    out = tmp_path / "killed"
+    args = [sys.executable, str(ROOT / "train.py"), *tiny_flags(cfg), "--checkpoint_every", "1000",
+            "--out", str(out), "--no_progress"]
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "metrics.csv").exists() and (out / run_io.RESUME_FILE).exists():
+            rows = run_io.read_metrics_csv(out / "metrics.csv")
+            if rows:
+                break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be killed: " + proc.stderr.read().decode()[-500:]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+    # Whatever moment the kill hit, both files parse.
+    rows = run_io.read_metrics_csv(out / "metrics.csv")
+    assert rows and all(np.isfinite(list(r.values())).all() for r in rows)
+    setup = runner.Setup(cfg, tiny_setup.env, tiny_setup.agent)
+    template = jax.eval_shape(lambda k: runner.init_loop_state(cfg, setup.env, setup.agent, k), jax.random.key(0))
+    template = jax.tree_util.tree_map(lambda x: jax.numpy.zeros(x.shape, x.dtype)
+                                      if not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+                                      else jax.random.split(jax.random.key(0), x.shape[0]) if x.shape
+                                      else jax.random.key(0), template)
+    state, progress = run_io.load_run_state(out / run_io.RESUME_FILE, template)
+    assert int(state.env_steps) == progress["env_steps"] >= 1000
+
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(out), "--no_progress"],
+                            capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    final = run_io.read_metrics_csv(out / "metrics.csv")
+    assert [r["env_steps"] for r in final] == [2000, 4000, 6000, 8000]
+
+
+def test_divergence_stops_with_one_line_and_keeps_last_good_checkpoint(tmp_path):
+    # An absurd learning rate blows the critic up at the first updates (after 500 transitions).
+    out = tmp_path / "diverged"
+    result = run_cli(*tiny_flags(), "--critic_lr", "1e30", "--checkpoint_every", "200", "--out", str(out),
+                     "--no_progress")
+    assert result.returncode == 3, result.stderr[-2000:]
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "diverged:" in lines[0] and "before 600 transitions" in lines[0], lines
+    payload = run_io.read_run_state(out / run_io.RESUME_FILE)
+    assert payload["progress"]["env_steps"] == 400
+    assert all(np.isfinite(np.asarray(x, dtype=np.float64)).all() for x in payload["leaves"]
+               if np.asarray(x).dtype.kind == "f")
+
+
+@pytest.fixture()
+def run_copy(tiny_run, tmp_path):
+    copy = tmp_path / "run"
+    shutil.copytree(tiny_run.run_dir, copy)
+    return copy
+
+
+@pytest.mark.parametrize("case, message", [
+    ("not_a_run", "not a run directory"),
+    ("no_checkpoint", "no checkpoint to resume from"),
+    ("truncated", "is corrupt or truncated"),
+    ("garbage", "is corrupt or truncated"),
+    ("other_env", "the run has env='inverted_pendulum', not 'hopper'"),
+    ("other_algo", "the run has algo='stac', not 'sac'"),
+])
+def test_bad_resume_inputs_fail_in_one_line(case, message, run_copy, tmp_path):
+    args = ["--resume", str(run_copy)]
+    resume_file = run_copy / run_io.RESUME_FILE
+    if case == "not_a_run":
+        args = ["--resume", str(tmp_path)]
+    elif case == "no_checkpoint":
+        resume_file.unlink()
+    elif case == "truncated":
+        resume_file.write_bytes(resume_file.read_bytes()[: resume_file.stat().st_size // 2])
+    elif case == "garbage":
+        resume_file.write_bytes(b"\x00not msgpack at all")
+    elif case == "other_env":
+        args += ["--env", "hopper"]
+    elif case == "other_algo":
+        args += ["--algo", "sac"]
+    result = run_cli(*args, timeout=120)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1 and message in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_overwrite_replaces_an_existing_run_directory(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    result = run_cli(*tiny_flags(), "--out", str(out), "--overwrite", "--no_progress")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert not (out / "old.txt").exists() and (out / "metrics.csv").is_file()
