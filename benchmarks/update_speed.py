@@ -15,6 +15,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from stac_brax import replay_buffer
 from stac_brax.config import Config
@@ -39,6 +40,7 @@ def main():
     p.add_argument("--hidden", default="256,256")
     p.add_argument("--dropout", type=float, default=0.0)
     p.add_argument("--updates", type=int, default=500)
+    p.add_argument("--repeats", type=int, default=5, help="timed repetitions; the median is reported")
     args = p.parse_args()
 
     cfg = Config(batch_size=args.batch_size, hidden=tuple(int(w) for w in args.hidden.split(",")),
@@ -66,12 +68,16 @@ def main():
         train, replay_buffer.sample(buf, key, cfg.batch_size), key).compile()
     flops = (one.cost_analysis() or {}).get("flops", float("nan"))
     jax.block_until_ready(compiled(train, key))
-    t = time.perf_counter()
-    jax.block_until_ready(compiled(train, key))
-    ups = args.updates / (time.perf_counter() - t)
+    rates = []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(train, key))
+        rates.append(args.updates / (time.perf_counter() - t))
+    ups = float(np.median(rates))
     gflops = matmul_gflops()
     print(f"obs {args.obs} act {args.act} batch {cfg.batch_size} hidden {cfg.hidden} dropout {cfg.dropout}: "
-          f"{ups:.1f} updates/s ({1e3 / ups:.2f} ms), compile {compile_s:.1f}s; "
+          f"{ups:.1f} updates/s median of {args.repeats} (range {min(rates):.0f}-{max(rates):.0f}; "
+          f"{1e3 / ups:.2f} ms), compile {compile_s:.1f}s; "
           f"{flops / 1e6:.0f} MFLOP/update -> {flops * ups / 1e9:.1f} GFLOP/s, "
           f"matmul 256^3 {gflops:.0f} GFLOP/s ({100 * flops * ups / 1e9 / gflops:.0f}% of it)")
 

@@ -15,9 +15,15 @@ runs ``cfg.eval_episodes`` fresh envs for one episode each (up to
   Returns of time-limited episodes are cut at the limit (no bootstrap), which
   makes the last ~1/(1-gamma) steps look overestimated; ``value_error_start``
   reports the error at t = 0 alone, the paper's "beginning of episodes".
+
+Its pieces (``make_rollout`` -> :class:`Trajectory`, ``discounted_soft_returns``,
+``episode_stats``, ``summarize_episodes``) are shared with
+``python -m stac_brax.evaluate``, which also keeps the per-step series.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -50,37 +56,92 @@ def discounted_soft_returns(rewards, log_probs, alive, gamma, alpha):
 
 def make_evaluate(cfg, env, agent: Agent):
     """Builds ``evaluate(train_state, key) -> metrics`` (see module docstring)."""
-    n, horizon = cfg.eval_episodes, cfg.episode_length
-    deterministic = cfg.eval_deterministic
+    rollout = make_rollout(env, agent, cfg.eval_episodes, cfg.episode_length, cfg.eval_deterministic)
 
     def evaluate(train: TrainState, key, hparams):
+        traj = rollout(train, key)
+        returns = discounted_soft_returns(traj.reward, traj.log_prob, traj.alive, hparams.gamma,
+                                          jnp.exp(train.log_alpha))
+        return summarize_episodes(episode_stats(traj, returns))
+
+    return evaluate
+
+
+# -- the pieces of evaluate, shared with ``python -m stac_brax.evaluate`` -------
+
+class Trajectory(NamedTuple):
+    """One batch of evaluation episodes, time-major: T = horizon steps, n episodes.
+
+    reward, log_prob, mu, sigma, alive: (T, n). At step t, ``mu``/``sigma`` are
+    the critic's N(mu, sigma^2) at the visited (s_t, a_t) (dropout off),
+    ``log_prob`` is log pi(a_t|s_t), ``alive[t]`` is 1 while step t belongs to
+    the episode (the step that ends it included).
+    qpos, qvel: (T, n, nq) / (T, n, nv), the physics state s_t in which a_t was
+    taken (for replay in a MuJoCo model), or None when not recorded.
+    """
+
+    reward: jax.Array
+    log_prob: jax.Array
+    mu: jax.Array
+    sigma: jax.Array
+    alive: jax.Array
+    qpos: Optional[jax.Array] = None
+    qvel: Optional[jax.Array] = None
+
+
+def make_rollout(env, agent: Agent, episodes: int, horizon: int, deterministic: bool,
+                 record_physics: bool = False):
+    """Builds ``rollout(train_state, key) -> Trajectory``: one episode in each of
+    ``episodes`` fresh envs, ``horizon`` steps in one ``lax.scan`` (static shapes).
+
+    ``deterministic``: mean action with dropout off, else sampled actions with
+    the policy's dropout on. ``record_physics`` also keeps the MJX pipeline
+    state's qpos/qvel of every step (the env must be MJX-backed).
+    """
+
+    def rollout(train: TrainState, key) -> Trajectory:
         k_reset, k_steps = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
 
         def step(carry, k_act):
             state, alive = carry
             action = agent.act(train, state.obs, k_act, deterministic=deterministic)
-            mu, _ = agent.critic_value(train, state.obs, action)
+            mu, sigma = agent.critic_value(train, state.obs, action)
             log_prob = agent.log_prob(train, state.obs, action)
+            physics = (state.pipeline_state.qpos, state.pipeline_state.qvel) if record_physics else (None, None)
             next_state = jax.vmap(env.step)(state, action)
-            out = (next_state.reward, log_prob, mu, alive)
+            out = Trajectory(next_state.reward, log_prob, mu, sigma, alive, *physics)
             # After its first done an env auto-resets; masking drops that tail.
             return (next_state, alive * (1.0 - next_state.done)), out
 
-        _, (rewards, log_probs, mus, alive) = jax.lax.scan(
-            step, (state, jnp.ones((n,), jnp.float32)), jax.random.split(k_steps, horizon)
+        _, traj = jax.lax.scan(
+            step, (state, jnp.ones((episodes,), jnp.float32)), jax.random.split(k_steps, horizon)
         )
-        alpha = jnp.exp(train.log_alpha)
-        returns = discounted_soft_returns(rewards, log_probs, alive, hparams.gamma, alpha)
-        lengths = jnp.sum(alive, axis=0)
-        episode_returns = jnp.sum(rewards * alive, axis=0)
-        per_episode_error = jnp.sum((mus - returns) * alive, axis=0) / jnp.maximum(lengths, 1.0)
-        return {
-            "eval_return": jnp.mean(episode_returns),
-            "eval_return_std": jnp.std(episode_returns),
-            "eval_length": jnp.mean(lengths),
-            "value_error": jnp.mean(per_episode_error),
-            "value_error_start": jnp.mean(mus[0] - returns[0]),
-        }
+        return traj
 
-    return evaluate
+    return rollout
+
+
+def episode_stats(traj: Trajectory, returns) -> dict:
+    """Per-episode numbers, each (n,): ``return`` (undiscounted), ``length``,
+    ``value_error`` (mean over the episode's steps of mu - G) and
+    ``value_error_start`` (mu - G at t = 0). ``returns``: (T, n) realised soft
+    returns G from :func:`discounted_soft_returns`."""
+    lengths = jnp.sum(traj.alive, axis=0)
+    return {
+        "return": jnp.sum(traj.reward * traj.alive, axis=0),
+        "length": lengths,
+        "value_error": jnp.sum((traj.mu - returns) * traj.alive, axis=0) / jnp.maximum(lengths, 1.0),
+        "value_error_start": traj.mu[0] - returns[0],
+    }
+
+
+def summarize_episodes(stats: dict) -> dict:
+    """The EVAL_METRICS (scalars) of :func:`episode_stats`' per-episode numbers."""
+    return {
+        "eval_return": jnp.mean(stats["return"]),
+        "eval_return_std": jnp.std(stats["return"]),
+        "eval_length": jnp.mean(stats["length"]),
+        "value_error": jnp.mean(stats["value_error"]),
+        "value_error_start": jnp.mean(stats["value_error_start"]),
+    }
