@@ -120,16 +120,15 @@ def load_config(run_dir: Path) -> Config:
 
 def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
     """Eval return with a +-std band (over eval episodes) against transitions."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    # A bare Figure (no pyplot) renders off-screen without touching the global
+    # backend, so a notebook's inline plots keep working after a run.
+    from matplotlib.figure import Figure
 
     steps = np.array([r["env_steps"] for r in rows])
     mean = np.array([r["eval_return"] for r in rows])
     std = np.array([r["eval_return_std"] for r in rows])
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.plot(steps, mean, label="eval return")
     ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
     ax.set_xlabel("transitions")
@@ -139,7 +138,6 @@ def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
 
 
