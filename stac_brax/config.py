@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Optional
 
-ALGORITHMS = ("stac",)
+ALGORITHMS = ("stac", "sac", "droq", "tqc", "topsac", "redq")
 
 
 @dataclass(frozen=True)
@@ -23,19 +23,25 @@ class EnvPreset:
     beta: float
     dropout: float
     total_steps: int
+    tqc_drop: int  # TQC's quantiles dropped per critic, out of 25 (Table 5's n_drop)
 
 
-# Table 5 (target entropy, beta, dropout); 300k steps, 50k for the pendulum.
+# Table 5 (target entropy, beta, dropout, TQC quantile drop); 300k steps, 50k for the pendulum.
 PRESETS = {
-    "ant": EnvPreset(-4.0, 0.5, 0.01, 300_000),
-    "halfcheetah": EnvPreset(-3.0, 0.25, 0.0, 300_000),
-    "hopper": EnvPreset(-1.0, 0.5, 0.005, 300_000),
-    "humanoid": EnvPreset(-8.0, 1.0, 0.01, 300_000),
-    "inverted_double_pendulum": EnvPreset(-1.0, 1.0, 0.01, 50_000),
-    "walker2d": EnvPreset(-3.0, 0.5, 0.0, 300_000),
-    "BipedalWalker-v3": EnvPreset(-2.0, 0.5, 0.005, 300_000),
-    "BipedalWalkerHardcore-v3": EnvPreset(-2.0, 0.0, 0.0, 300_000),
+    "ant": EnvPreset(-4.0, 0.5, 0.01, 300_000, 5),
+    "halfcheetah": EnvPreset(-3.0, 0.25, 0.0, 300_000, 0),
+    "hopper": EnvPreset(-1.0, 0.5, 0.005, 300_000, 5),
+    "humanoid": EnvPreset(-8.0, 1.0, 0.01, 300_000, 12),
+    "inverted_double_pendulum": EnvPreset(-1.0, 1.0, 0.01, 50_000, 3),
+    "walker2d": EnvPreset(-3.0, 0.5, 0.0, 300_000, 5),
+    "BipedalWalker-v3": EnvPreset(-2.0, 0.5, 0.005, 300_000, 3),
+    "BipedalWalkerHardcore-v3": EnvPreset(-2.0, 0.0, 0.0, 300_000, 1),
 }
+# Baselines' dropout when --dropout is not given: DroQ's 0.01 (Table 4), none for the others.
+BASELINE_DROPOUT = {"sac": 0.0, "droq": 0.01, "tqc": 0.0, "topsac": 0.0, "redq": 0.0}
+# TQC's quantiles dropped per critic on envs without a preset (TQC paper's default).
+DEFAULT_TQC_DROP = 2
+NUM_QUANTILES = 25  # per critic, TQC and TOP-SAC (Table 4)
 # Envs the paper did not run: SAC's usual -|A| entropy, mid-range beta and dropout.
 DEFAULT_BETA = 0.5
 DEFAULT_DROPOUT = 0.01
@@ -53,7 +59,7 @@ class Config:
     env: str = "halfcheetah"
     """Env name: ant, halfcheetah, hopper, humanoid, inverted_double_pendulum, walker2d, or any Brax env."""
     algo: str = "stac"
-    """Algorithm (stac)."""
+    """Algorithm: stac, or a paper baseline: sac, droq, tqc, topsac, redq."""
     num_envs: int = 16
     """Envs stepped as one batch; one vector step adds num_envs transitions."""
     utd: int = 1
@@ -73,9 +79,11 @@ class Config:
     seed: int = 0
     """Seed of everything: network init, envs, dropout, sampling."""
     beta: Optional[float] = None
-    """Pessimism on the critic's sigma in TD target and policy loss (preset: Table 5)."""
+    """STAC only: pessimism on the critic's sigma in TD target and policy loss (preset: Table 5)."""
     dropout: Optional[float] = None
-    """Dropout rate of critic and policy, in [0, 1) (preset: Table 5)."""
+    """Dropout rate in [0, 1) of critic and policy for stac (preset: Table 5); of the critics only for the baselines (default: droq 0.01, others 0)."""
+    quantile_drop: Optional[int] = None
+    """TQC only: top quantiles dropped per critic from the pooled target, out of 25 (preset: Table 5, else 2)."""
     target_entropy: Optional[float] = None
     """Target policy entropy for the temperature (preset: Table 5, else -action_size)."""
     target_dropout: bool = True
@@ -128,7 +136,12 @@ class Config:
         if self.beta is None:
             updates["beta"] = preset.beta if preset else DEFAULT_BETA
         if self.dropout is None:
-            updates["dropout"] = preset.dropout if preset else DEFAULT_DROPOUT
+            if self.algo in BASELINE_DROPOUT:
+                updates["dropout"] = BASELINE_DROPOUT[self.algo]
+            else:
+                updates["dropout"] = preset.dropout if preset else DEFAULT_DROPOUT
+        if self.quantile_drop is None:
+            updates["quantile_drop"] = preset.tqc_drop if preset else DEFAULT_TQC_DROP
         if self.target_entropy is None:
             if preset is not None:
                 updates["target_entropy"] = preset.target_entropy
@@ -204,5 +217,8 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"--{name} must be a finite number > 0, got {value}")
     if cfg.target_entropy is not None and not math.isfinite(cfg.target_entropy):
         raise ConfigError(f"--target_entropy must be finite, got {cfg.target_entropy}")
+    if cfg.quantile_drop is not None and (not isinstance(cfg.quantile_drop, int) or isinstance(cfg.quantile_drop, bool)
+                                          or not 0 <= cfg.quantile_drop < NUM_QUANTILES):
+        raise ConfigError(f"--quantile_drop must be an integer in [0, {NUM_QUANTILES}), got {cfg.quantile_drop!r}")
     if not cfg.hidden or any((not isinstance(w, int)) or w <= 0 for w in cfg.hidden):
         raise ConfigError(f"--hidden must be positive layer widths, got {cfg.hidden}")

@@ -8,7 +8,12 @@ metrics)``, a pure function that runs ``cfg.steps_per_chunk`` vector steps with
    ``start_steps`` transitions have been collected, else the policy with dropout),
 2. steps them, storing (s, a, r, true s', terminated) in the replay buffer,
 3. runs ``num_envs * utd`` gradient updates, once ``start_steps`` transitions
-   are in the buffer, so updates per transition equal ``utd`` whatever num_envs.
+   are in the buffer, so updates per transition equal ``utd`` whatever num_envs,
+4. hands the returns of the episodes that just ended to the agent's
+   ``on_episodes`` hook, if it has one (TOP-SAC's optimism bandit).
+
+The loop is generic over the :class:`~stac_brax.stac.Agent` (STAC or a
+baseline of :mod:`stac_brax.algos`): it logs the agent's own ``metric_names``.
 
 Vector steps past ``total_steps`` are skipped, so the last chunk stops on time
 with the same compiled program. Jit ``chunk`` once and call it chunk after chunk.
@@ -22,7 +27,7 @@ import jax.numpy as jnp
 
 from stac_brax import replay_buffer
 from stac_brax.replay_buffer import ReplayBuffer, Transition
-from stac_brax.stac import UPDATE_METRICS, Agent, STACHyperparams, TrainState
+from stac_brax.stac import Agent
 
 
 @flax.struct.dataclass
@@ -31,8 +36,8 @@ class LoopState:
 
     env_state: object  # batched env State, leading axis num_envs
     buffer: ReplayBuffer
-    train: TrainState
-    hparams: STACHyperparams
+    train: object  # the agent's train state (stac.TrainState for STAC)
+    hparams: object  # the agent's traced hyperparameters (stac.STACHyperparams for STAC)
     key: jax.Array
     env_steps: jax.Array  # int32 (), transitions collected so far
 
@@ -52,7 +57,12 @@ def init_loop_state(cfg, env, agent: Agent, key) -> LoopState:
     )
 
 
-CHUNK_METRICS = UPDATE_METRICS + ("updates", "episodes", "train_return", "train_length")
+LOOP_METRICS = ("updates", "episodes", "train_return", "train_length")
+
+
+def chunk_metric_names(agent: Agent) -> tuple:
+    """The metrics of one chunk: the agent's update metrics, then the loop's own."""
+    return tuple(agent.metric_names) + LOOP_METRICS
 
 
 def make_chunk(cfg, env, agent: Agent):
@@ -65,8 +75,10 @@ def make_chunk(cfg, env, agent: Agent):
     num_envs, action_size = cfg.num_envs, env.action_size
     updates_per_step = cfg.num_envs * cfg.utd
     step_env = jax.vmap(env.step)
+    update_metrics = tuple(agent.metric_names)
+    chunk_metrics = chunk_metric_names(agent)
 
-    def run_updates(train: TrainState, buffer: ReplayBuffer, hparams, key):
+    def run_updates(train, buffer: ReplayBuffer, hparams, key):
         def one_update(train, key):
             k_sample, k_update = jax.random.split(key)
             batch = replay_buffer.sample(buffer, k_sample, cfg.batch_size)
@@ -76,7 +88,7 @@ def make_chunk(cfg, env, agent: Agent):
         return train, jax.tree_util.tree_map(jnp.sum, metrics)
 
     def skip_updates(train, buffer, hparams, key):
-        return train, {name: jnp.zeros((), jnp.float32) for name in UPDATE_METRICS}
+        return train, {name: jnp.zeros((), jnp.float32) for name in update_metrics}
 
     def vector_step(ls: LoopState):
         key, k_act, k_random, k_update = jax.random.split(ls.key, 4)
@@ -99,6 +111,9 @@ def make_chunk(cfg, env, agent: Agent):
             do_update, run_updates, skip_updates, ls.train, buffer, ls.hparams, k_update
         )
         done = env_state.done
+        if agent.on_episodes is not None:
+            # E.g. TOP's bandit: learns from the returns of the episodes that just ended.
+            train = agent.on_episodes(train, info["last_return"], done)
         stats = dict(update_sums)
         stats["updates"] = jnp.where(do_update, updates_per_step, 0).astype(jnp.float32)
         stats["episodes"] = jnp.sum(done)
@@ -108,7 +123,7 @@ def make_chunk(cfg, env, agent: Agent):
         return new_ls, stats
 
     def idle_step(ls: LoopState):
-        zeros = {name: jnp.zeros((), jnp.float32) for name in CHUNK_METRICS}
+        zeros = {name: jnp.zeros((), jnp.float32) for name in chunk_metrics}
         return ls, zeros
 
     def scan_body(ls: LoopState, _):
@@ -119,7 +134,7 @@ def make_chunk(cfg, env, agent: Agent):
         sums = jax.tree_util.tree_map(jnp.sum, stats)
         updates = jnp.maximum(sums["updates"], 1.0)
         episodes = jnp.maximum(sums["episodes"], 1.0)
-        metrics = {name: sums[name] / updates for name in UPDATE_METRICS}
+        metrics = {name: sums[name] / updates for name in update_metrics}
         metrics["updates"] = sums["updates"]
         metrics["episodes"] = sums["episodes"]
         metrics["train_return"] = sums["train_return"] / episodes

@@ -102,3 +102,53 @@ def tanh_gaussian_log_prob_pre_tanh(u, mean, log_std):
     gaussian = -0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
     log_det = 2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u))
     return jnp.sum(gaussian - log_det, axis=-1)
+
+
+class _MemberCritic(nn.Module):
+    """One member of :class:`EnsembleCritic`: the shared hidden block, then
+    ``num_outputs`` linear heads (1: a point Q-value, M: M quantiles).
+    ``deterministic`` is an attribute so that ``nn.vmap`` only maps arrays."""
+
+    widths: Sequence[int]
+    dropout_rate: float
+    use_layer_norm: bool
+    num_outputs: int
+    deterministic: bool
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = jnp.concatenate([obs, action], axis=-1)
+        x = HiddenBlock(self.widths, self.dropout_rate, self.use_layer_norm)(x, self.deterministic)
+        return nn.Dense(self.num_outputs)(x)
+
+
+class EnsembleCritic(nn.Module):
+    """``num_critics`` independent critics evaluated in one vectorised call.
+
+    Every member has the paper's critic body ([Dense, Dropout, LayerNorm, ReLU]
+    x depth, Appendix D) with its own parameters (a leading axis of size
+    ``num_critics`` on every leaf) and its own dropout masks. Inputs obs
+    (..., obs_dim) and action (..., act_dim), shared by all members; returns
+    (num_critics, ..., num_outputs). Calling an ensemble built with a smaller
+    ``num_critics`` on a slice of the parameters' leading axis evaluates only
+    those members (REDQ's in-target subset).
+    """
+
+    num_critics: int
+    num_outputs: int = 1
+    widths: Sequence[int] = (256, 256)
+    dropout_rate: float = 0.0
+    use_layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, obs, action, deterministic: bool = False):
+        members = nn.vmap(
+            _MemberCritic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True, "dropout": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return members(self.widths, self.dropout_rate, self.use_layer_norm, self.num_outputs, deterministic,
+                       name="members")(obs, action)

@@ -24,7 +24,7 @@ from stac_brax.config import Config, ConfigError
 from stac_brax.evaluation import make_evaluate
 from stac_brax.loop import init_loop_state, make_chunk
 from stac_brax.replay_buffer import buffer_bytes
-from stac_brax.stac import make_stac
+from stac_brax.algos import make_agent
 
 # Leave headroom for XLA's own buffers, the networks and the envs.
 MEMORY_FRACTION = 0.8
@@ -75,7 +75,7 @@ def prepare(cfg: Config) -> Setup:
     cfg = cfg.resolved(action_size=env.action_size)
     config_lib.validate(cfg)
     check_memory(cfg, env)
-    agent = make_stac(cfg, env.observation_size, env.action_size)
+    agent = make_agent(cfg, env.observation_size, env.action_size)
     return Setup(cfg, env, agent)
 
 

@@ -14,7 +14,7 @@ beta, polyak, target entropy) travel as the traced pytree :class:`STACHyperparam
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import flax.struct
 import jax
@@ -54,16 +54,29 @@ class TrainState:
     num_updates: jax.Array  # int32 ()
 
 
+UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mu", "sigma", "td_target", "entropy", "alpha")
+
+
 class Agent(NamedTuple):
-    """Pure functions of one algorithm; ``hparams`` is their default hyperparameters."""
+    """Pure functions of one algorithm; ``hparams`` is their default hyperparameters.
+
+    Shared by STAC and the baselines in :mod:`stac_brax.algos`. Every agent's
+    train state has ``log_alpha`` and ``num_updates`` and its hparams a
+    ``gamma`` (evaluation and the runner read them); ``update`` returns exactly
+    the scalar metrics named in ``metric_names``.
+    """
 
     init: Callable  # key -> TrainState
     act: Callable  # (TrainState, obs (n, obs_dim), key, deterministic) -> action (n, act_dim)
     update: Callable  # (TrainState, Transition (b, ...), key, hparams) -> (TrainState, metrics)
-    critic_value: Callable  # (TrainState, obs, action) -> (mu, sigma), dropout off
+    critic_value: Callable  # (TrainState, obs, action) -> (mu, sigma) (baselines: mean, spread), dropout off
     log_prob: Callable  # (TrainState, obs, action) -> log pi(action|obs), dropout off
-    td_target: Callable  # (TrainState, Transition, next_action_key, dropout_key, hparams) -> (b,)
-    hparams: STACHyperparams
+    td_target: Callable  # (TrainState, Transition, next_action_key, dropout_key, hparams) -> (b,) or (b, atoms)
+    hparams: object  # a traced pytree of scalars (STACHyperparams for STAC)
+    metric_names: tuple = UPDATE_METRICS  # the keys of update's metrics, in logging order
+    # (TrainState, episode_returns (n,), done (n,)) -> TrainState, called by the loop after
+    # every vector step with the returns of the envs whose episode just ended; None: no hook.
+    on_episodes: Optional[Callable] = None
 
 
 # -- the paper's equations, unit-tested on their own ---------------------------
@@ -224,7 +237,4 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         target_entropy=jnp.asarray(cfg.target_entropy, jnp.float32),
     )
     return Agent(init=init, act=act, update=update, critic_value=critic_value, log_prob=log_prob,
-                 td_target=td_target, hparams=hparams)
-
-
-UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mu", "sigma", "td_target", "entropy", "alpha")
+                 td_target=td_target, hparams=hparams, metric_names=UPDATE_METRICS, on_episodes=None)

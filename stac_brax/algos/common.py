@@ -1,0 +1,209 @@
+"""What the baselines share: SAC's tanh-Gaussian policy, temperature and update order.
+
+Every baseline of the paper's section 6 is a maximum-entropy actor-critic
+that differs from SAC only in its critic: how many networks, what they output
+(a point value or quantiles), the TD target, the critic loss and the value
+the policy maximises. :func:`build_agent` takes those four pieces and
+returns an :class:`~stac_brax.stac.Agent` whose ``update`` runs, like STAC's
+Algorithm 1: TD target from the lagged critics -> one critic gradient step ->
+one policy step against the updated critics -> one temperature step -> Polyak
+averaging. Same networks (``HiddenBlock``), optimisers and Table 4 settings
+as STAC, so that the comparison isolates the critic.
+
+The policy has no dropout for the baselines (``cfg.dropout`` goes to their
+critics only): SAC, TQC, TOP and REDQ use none, and DroQ puts it in the
+Q-functions alone (Hiraoka et al. 2021).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from stac_brax.networks import TanhGaussianPolicy, tanh_gaussian_log_prob_pre_tanh, tanh_gaussian_sample
+from stac_brax.replay_buffer import Transition
+from stac_brax.stac import Agent, TrainState, polyak_update, temperature_loss
+
+# The update metrics of every baseline (the loop logs them, averaged over a chunk).
+# ``mu``: the mean critic value at the batch's (s, a) over critics and quantiles;
+# ``sigma``: their spread (std over critics / atoms), the baselines' analogue of STAC's sigma.
+BASELINE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mu", "sigma", "td_target", "entropy", "alpha")
+
+
+@flax.struct.dataclass
+class BaselineHyperparams:
+    """Traced hyperparameters shared by the baselines (scalars, or arrays when vmapped)."""
+
+    gamma: jax.Array
+    polyak: jax.Array
+    target_entropy: jax.Array
+
+
+def baseline_hparams(cfg) -> BaselineHyperparams:
+    return BaselineHyperparams(
+        gamma=jnp.asarray(cfg.gamma, jnp.float32),
+        polyak=jnp.asarray(cfg.polyak, jnp.float32),
+        target_entropy=jnp.asarray(cfg.target_entropy, jnp.float32),
+    )
+
+
+def soft_bellman_target(reward, terminated, next_value, next_log_prob, gamma, alpha):
+    """r + gamma (1 - terminated) (next_value - alpha log pi(a'|s')).
+
+    reward, terminated, next_log_prob: (b,); next_value: (b,) or (b, atoms),
+    one target per atom then. Only true termination stops the bootstrap.
+    """
+    if next_value.ndim == 2:
+        reward, terminated, next_log_prob = reward[:, None], terminated[:, None], next_log_prob[:, None]
+    return reward + gamma * (1.0 - terminated) * (next_value - alpha * next_log_prob)
+
+
+def quantile_huber_loss(pred, target, kappa: float = 1.0):
+    """Quantile Huber loss of ``num_critics`` quantile critics against a shared target set.
+
+    pred: (N, b, M), critic n's M quantiles at fractions tau_m = (2m + 1) / (2M);
+    target: (b, K) target atoms (gradient stopped by the caller).
+    Returns sum over critics of mean over (batch, m, k) of
+    |tau_m - 1[u < 0]| * huber_kappa(u) / kappa, with u = target_k - pred_m
+    (Dabney et al. 2018). Summing over critics gives each critic the gradient of
+    its own loss, as SAC sums its twin critics' losses.
+    """
+    num_quantiles = pred.shape[-1]
+    tau = (2.0 * jnp.arange(num_quantiles, dtype=pred.dtype) + 1.0) / (2.0 * num_quantiles)
+    u = target[None, :, None, :] - pred[..., None]  # (N, b, M, K)
+    abs_u = jnp.abs(u)
+    huber = jnp.where(abs_u <= kappa, 0.5 * u**2, kappa * (abs_u - 0.5 * kappa))
+    weight = jnp.abs(tau[None, None, :, None] - (u < 0).astype(pred.dtype))
+    return jnp.sum(jnp.mean(weight * huber / kappa, axis=(1, 2, 3)))
+
+
+def make_policy(cfg, action_size: int):
+    """SAC's tanh-Gaussian policy on the shared hidden block, dropout off."""
+    return TanhGaussianPolicy(action_size=action_size, widths=tuple(cfg.hidden), dropout_rate=0.0)
+
+
+def build_agent(cfg, obs_size: int, action_size: int, *, critic, td_target: Callable, critic_loss: Callable,
+                policy_value: Callable, critic_value: Callable, hparams, init_extra: Callable = None,
+                metric_names: tuple = BASELINE_METRICS, extra_metrics: Callable = None,
+                on_episodes: Callable = None) -> Agent:
+    """An Agent from the algorithm-specific critic pieces (shared update skeleton).
+
+    critic: a flax module, ``apply(params, obs, action, deterministic, rngs)``.
+    td_target(state, batch, next_action, next_log_prob, dropout_key, hp) -> (b,) or (b, K),
+      built from ``state.target_critic_params``; gradient is stopped here.
+    critic_loss(pred, target) -> scalar, pred = critic.apply(params, obs, action) with dropout on.
+    policy_value(state, pred) -> (b,), the value the policy maximises from the
+      (updated) critics' outputs ``pred`` at (s, a ~ pi) (dropout on).
+    critic_value(pred) -> (mean (b,), spread (b,)) for logging and evaluation.
+    init_extra(key) -> dict of extra train-state fields (TOP's bandit); the
+      train state is then ``init_extra``'s class built by ``init_extra``.
+    """
+    policy = make_policy(cfg, action_size)
+    actor_opt = optax.adam(cfg.actor_lr)
+    critic_opt = optax.adam(cfg.critic_lr)
+    alpha_opt = optax.adam(cfg.alpha_lr)
+    target_deterministic = not cfg.target_dropout
+
+    def init(key):
+        k_actor, k_critic, k_extra = jax.random.split(key, 3)
+        obs = jnp.zeros((1, obs_size), jnp.float32)
+        action = jnp.zeros((1, action_size), jnp.float32)
+        actor_params = policy.init(k_actor, obs, deterministic=True)
+        critic_params = critic.init(k_critic, obs, action, deterministic=True)
+        log_alpha = jnp.log(jnp.asarray(cfg.init_alpha, jnp.float32))
+        fields = dict(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=critic_params,
+            actor_opt_state=actor_opt.init(actor_params),
+            critic_opt_state=critic_opt.init(critic_params),
+            alpha_opt_state=alpha_opt.init(log_alpha),
+            log_alpha=log_alpha,
+            num_updates=jnp.zeros((), jnp.int32),
+        )
+        if init_extra is None:
+            return TrainState(**fields)
+        return init_extra(k_extra, fields)
+
+    def sample_action(actor_params, obs, key):
+        mean, log_std = policy.apply(actor_params, obs, deterministic=True)
+        return tanh_gaussian_sample(mean, log_std, key)
+
+    def act(state, obs, key, deterministic: bool = False):
+        if deterministic:
+            mean, _ = policy.apply(state.actor_params, obs, deterministic=True)
+            return jnp.tanh(mean)
+        return sample_action(state.actor_params, obs, key)[0]
+
+    def log_prob(state, obs, action):
+        mean, log_std = policy.apply(state.actor_params, obs, deterministic=True)
+        u = jnp.arctanh(jnp.clip(action, -1.0 + 1e-6, 1.0 - 1e-6))
+        return tanh_gaussian_log_prob_pre_tanh(u, mean, log_std)
+
+    def value(state, obs, action):
+        return critic_value(critic.apply(state.critic_params, obs, action, deterministic=True))
+
+    def target_fn(state, batch: Transition, next_action_key, target_dropout_key, hp):
+        next_action, next_log_prob = sample_action(state.actor_params, batch.next_obs, next_action_key)
+        target = td_target(state, batch, next_action, next_log_prob, target_dropout_key, hp)
+        return jax.lax.stop_gradient(target)
+
+    def update(state, batch: Transition, key, hp):
+        k_next, k_target, k_critic, k_actor, k_actor_critic = jax.random.split(key, 5)
+        alpha = jnp.exp(state.log_alpha)
+        target = target_fn(state, batch, k_next, k_target, hp)
+
+        def critic_loss_fn(params):
+            pred = critic.apply(params, batch.obs, batch.action, deterministic=False, rngs={"dropout": k_critic})
+            return critic_loss(pred, target), pred
+
+        (loss_c, pred), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
+        updates, critic_opt_state = critic_opt.update(grads, state.critic_opt_state)
+        critic_params = optax.apply_updates(state.critic_params, updates)
+
+        # Policy step against the freshly updated critics (same order as STAC).
+        def actor_loss_fn(params):
+            action, logp = sample_action(params, batch.obs, k_actor)
+            q_pred = critic.apply(critic_params, batch.obs, action, deterministic=False,
+                                  rngs={"dropout": k_actor_critic})
+            return jnp.mean(alpha * logp - policy_value(state, q_pred)), logp
+
+        (loss_a, logp), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
+        updates, actor_opt_state = actor_opt.update(grads, state.actor_opt_state)
+        actor_params = optax.apply_updates(state.actor_params, updates)
+
+        loss_alpha, alpha_grad = jax.value_and_grad(temperature_loss)(state.log_alpha, logp, hp.target_entropy)
+        updates, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
+        log_alpha = optax.apply_updates(state.log_alpha, updates)
+
+        new_state = state.replace(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=polyak_update(state.target_critic_params, critic_params, hp.polyak),
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=alpha_opt_state,
+            log_alpha=log_alpha,
+            num_updates=state.num_updates + 1,
+        )
+        mean, spread = critic_value(pred)
+        metrics = {
+            "critic_loss": loss_c,
+            "actor_loss": loss_a,
+            "alpha_loss": loss_alpha,
+            "mu": jnp.mean(mean),
+            "sigma": jnp.mean(spread),
+            "td_target": jnp.mean(target),
+            "entropy": -jnp.mean(logp),
+            "alpha": alpha,
+        }
+        if extra_metrics is not None:
+            metrics.update(extra_metrics(state))
+        return new_state, metrics
+
+    return Agent(init=init, act=act, update=update, critic_value=value, log_prob=log_prob, td_target=target_fn,
+                 hparams=hparams, metric_names=metric_names, on_episodes=on_episodes)

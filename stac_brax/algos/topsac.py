@@ -1,0 +1,174 @@
+"""TOP-SAC: Tactical Optimism and Pessimism (Moskovitz et al. 2021) with SAC's policy.
+
+Two quantile critics Z_1, Z_2 (M = 25 quantiles each). Per quantile m, their
+mean and spread give a belief with optimism beta:
+
+    mu_m = (z_1m + z_2m) / 2,   sigma_m = |z_1m - z_2m| / 2  (std over the two critics),
+    belief_m(s, a) = mu_m + beta sigma_m.
+
+TD target per quantile, from the lagged critics at a' ~ pi(.|s'):
+
+    y_m = r + gamma (1 - terminated) (belief_m(s', a') - alpha log pi(a'|s')),
+
+both critics fit the M target atoms by the quantile Huber loss; the policy
+maximises mean_m belief_m(s, a) - alpha log pi (the paper's TOPSAC: TOP with
+SAC's maximum-entropy policy in place of TD3's).
+
+beta is chosen by an exponential-weights bandit over the arms [-1, -0.5, 0]
+(Table 4), re-drawn after each finished training episode and fed with the
+change in episode return since the previous episode (TOP's ExpWeights: feedback
+centred on and scaled by the last ``window`` feedbacks, lr 0.1, decay 0.9).
+The bandit state lives in the train state and is updated inside the compiled
+loop by the agent's ``on_episodes`` hook.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from stac_brax.algos.common import BASELINE_METRICS, baseline_hparams, build_agent, quantile_huber_loss
+from stac_brax.algos.common import soft_bellman_target
+from stac_brax.config import NUM_QUANTILES
+from stac_brax.networks import EnsembleCritic
+from stac_brax.stac import TrainState
+
+TOP_ARMS = (-1.0, -0.5, 0.0)  # optimism beta of each arm (Table 4)
+BANDIT_LR = 0.1
+BANDIT_WINDOW = 10
+BANDIT_DECAY = 0.9  # TOP's ExpWeights default: forgets old evidence about an arm
+TOP_METRICS = BASELINE_METRICS + ("beta",)
+
+
+@flax.struct.dataclass
+class BanditState:
+    """TOP's exponential-weights bandit, as arrays (K arms, W = window)."""
+
+    log_weights: jax.Array  # (K,) arm scores l; P(arm) = softmax(l)
+    arm: jax.Array  # int32 (), the arm in use
+    feedback: jax.Array  # (W,) ring buffer of the last W feedbacks
+    num_feedback: jax.Array  # int32 (), feedbacks received (ring index = num_feedback % W)
+    prev_return: jax.Array  # float32 (), the previous finished episode's return
+    has_prev: jax.Array  # bool (), whether a previous episode exists
+    key_data: jax.Array  # uint32 raw PRNG key of the arm draws (raw so checkpoints need no key type)
+
+
+@flax.struct.dataclass
+class TOPTrainState(TrainState):
+    """SAC's train state plus the bandit."""
+
+    bandit: BanditState = None
+
+
+def init_bandit(key, num_arms: int = len(TOP_ARMS), window: int = BANDIT_WINDOW) -> BanditState:
+    k_arm, k_next = jax.random.split(key)
+    return BanditState(
+        log_weights=jnp.zeros((num_arms,), jnp.float32),
+        arm=jax.random.randint(k_arm, (), 0, num_arms, jnp.int32),  # TOP starts from a random arm
+        feedback=jnp.zeros((window,), jnp.float32),
+        num_feedback=jnp.zeros((), jnp.int32),
+        prev_return=jnp.zeros((), jnp.float32),
+        has_prev=jnp.zeros((), bool),
+        key_data=_raw(k_next),
+    )
+
+
+def _raw(key):
+    """uint32 key data of a typed or raw PRNG key."""
+    return jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+
+
+def bandit_feedback(b: BanditState, feedback, lr=BANDIT_LR, decay=BANDIT_DECAY) -> BanditState:
+    """One ExpWeights update of the arm in use with a scalar feedback.
+
+    The bandit is non-stationary (the critics and policy change), so the
+    feedback is centred on the mean of the last W feedbacks (itself included)
+    and divided by their std (+1e-4; 1 while only one is stored):
+        f = (feedback - mean) / (std + 1e-4),
+        l[arm] <- decay l[arm] + lr f / max(exp(decay l[arm]), 1e-4).
+    """
+    window = b.feedback.shape[0]
+    buf = b.feedback.at[b.num_feedback % window].set(feedback)
+    count = jnp.minimum(b.num_feedback + 1, window)
+    valid = (jnp.arange(window) < count).astype(jnp.float32)
+    mean = jnp.sum(buf * valid) / count
+    std = jnp.sqrt(jnp.sum(jnp.square(buf - mean) * valid) / count)
+    norm = jnp.where(count > 1, std, 1.0)
+    f = (feedback - mean) / (norm + 1e-4)
+    decayed = b.log_weights[b.arm] * decay
+    new_l = decayed + lr * f / jnp.maximum(jnp.exp(decayed), 1e-4)
+    return b.replace(log_weights=b.log_weights.at[b.arm].set(new_l), feedback=buf, num_feedback=b.num_feedback + 1)
+
+
+def bandit_draw(b: BanditState) -> BanditState:
+    """Draws the next arm with probabilities softmax(l)."""
+    key, k_draw = jax.random.split(jax.random.wrap_key_data(b.key_data))
+    arm = jax.random.categorical(k_draw, b.log_weights).astype(jnp.int32)
+    return b.replace(arm=arm, key_data=_raw(key))
+
+
+def bandit_episode_end(b: BanditState, episode_return) -> BanditState:
+    """After a training episode: learn from its return's improvement, then draw beta anew."""
+    b = jax.lax.cond(b.has_prev, lambda b: bandit_feedback(b, episode_return - b.prev_return), lambda b: b, b)
+    b = bandit_draw(b)
+    return b.replace(prev_return=jnp.asarray(episode_return, jnp.float32), has_prev=jnp.ones((), bool))
+
+
+def bandit_on_episodes(b: BanditState, episode_returns, done) -> BanditState:
+    """Feeds the episodes that ended in this vector step, in env order.
+
+    episode_returns, done: (n,); only entries with done set are used.
+    """
+
+    def one(b, xs):
+        ret, d = xs
+        return jax.lax.cond(d > 0, bandit_episode_end, lambda b, _: b, b, ret), None
+
+    b, _ = jax.lax.scan(one, b, (episode_returns.astype(jnp.float32), done.astype(jnp.float32)))
+    return b
+
+
+def top_belief(z, beta):
+    """mu + beta sigma per quantile over the two critics; z: (2, b, M) -> (b, M).
+
+    sigma is written |z_1 - z_2| / 2 rather than ``jnp.std``: equal at every
+    point, but std's gradient is 0/0 = NaN where the critics agree exactly,
+    which poisons the policy gradient even when beta = 0.
+    """
+    return 0.5 * (z[0] + z[1]) + beta * 0.5 * jnp.abs(z[0] - z[1])
+
+
+def make_topsac(cfg, obs_size: int, action_size: int):
+    """TOP-SAC: two 25-quantile critics, bandit-chosen optimism in target and policy loss."""
+    critic = EnsembleCritic(num_critics=2, num_outputs=NUM_QUANTILES, widths=tuple(cfg.hidden),
+                            dropout_rate=cfg.dropout)
+    arms = jnp.asarray(TOP_ARMS, jnp.float32)
+    target_deterministic = not cfg.target_dropout
+
+    def beta_of(state):
+        return arms[state.bandit.arm]
+
+    def init_extra(key, fields):
+        return TOPTrainState(**fields, bandit=init_bandit(key))
+
+    def td_target(state, batch, next_action, next_log_prob, dropout_key, hp):
+        next_z = critic.apply(state.target_critic_params, batch.next_obs, next_action,
+                              deterministic=target_deterministic, rngs={"dropout": dropout_key})
+        return soft_bellman_target(batch.reward, batch.terminated, top_belief(next_z, beta_of(state)),
+                                   next_log_prob, hp.gamma, jnp.exp(state.log_alpha))  # (b, M)
+
+    def policy_value(state, pred):
+        return jnp.mean(top_belief(pred, beta_of(state)), axis=-1)
+
+    def critic_value(pred):
+        atoms = jnp.transpose(pred, (1, 0, 2)).reshape(pred.shape[1], -1)
+        return jnp.mean(atoms, axis=-1), jnp.std(atoms, axis=-1)
+
+    def on_episodes(state, episode_returns, done):
+        return state.replace(bandit=bandit_on_episodes(state.bandit, episode_returns, done))
+
+    return build_agent(cfg, obs_size, action_size, critic=critic, td_target=td_target,
+                       critic_loss=quantile_huber_loss, policy_value=policy_value, critic_value=critic_value,
+                       hparams=baseline_hparams(cfg), init_extra=init_extra, metric_names=TOP_METRICS,
+                       extra_metrics=lambda state: {"beta": beta_of(state)}, on_episodes=on_episodes)
