@@ -114,6 +114,30 @@ def polyak_update(target_params, params, polyak):
 
 # -- the agent -----------------------------------------------------------------
 
+def initial_train_fields(key, policy, critic, actor_opt, critic_opt, alpha_opt, init_alpha: float,
+                         obs_size: int, action_size: int) -> dict:
+    """The fields of a fresh :class:`TrainState` (shared by STAC and the baselines).
+
+    The target critic starts as a copy of the critic; alpha starts at ``init_alpha``.
+    """
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    action = jnp.zeros((1, action_size), jnp.float32)
+    actor_params = policy.init(k_actor, obs, deterministic=True)
+    critic_params = critic.init(k_critic, obs, action, deterministic=True)
+    log_alpha = jnp.log(jnp.asarray(init_alpha, jnp.float32))
+    return dict(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=critic_params,
+        actor_opt_state=actor_opt.init(actor_params),
+        critic_opt_state=critic_opt.init(critic_params),
+        alpha_opt_state=alpha_opt.init(log_alpha),
+        log_alpha=log_alpha,
+        num_updates=jnp.zeros((), jnp.int32),
+    )
+
+
 def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
     """Builds STAC for a resolved :class:`stac_brax.config.Config`."""
     hidden = tuple(cfg.hidden)
@@ -125,22 +149,8 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
     target_deterministic = not cfg.target_dropout
 
     def init(key) -> TrainState:
-        k_actor, k_critic = jax.random.split(key)
-        obs = jnp.zeros((1, obs_size), jnp.float32)
-        action = jnp.zeros((1, action_size), jnp.float32)
-        actor_params = policy.init(k_actor, obs, deterministic=True)
-        critic_params = critic.init(k_critic, obs, action, deterministic=True)
-        log_alpha = jnp.log(jnp.asarray(cfg.init_alpha, jnp.float32))
-        return TrainState(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=critic_params,
-            actor_opt_state=actor_opt.init(actor_params),
-            critic_opt_state=critic_opt.init(critic_params),
-            alpha_opt_state=alpha_opt.init(log_alpha),
-            log_alpha=log_alpha,
-            num_updates=jnp.zeros((), jnp.int32),
-        )
+        return TrainState(**initial_train_fields(key, policy, critic, actor_opt, critic_opt, alpha_opt,
+                                                 cfg.init_alpha, obs_size, action_size))
 
     def sample_action(actor_params, obs, key):
         k_drop, k_noise = jax.random.split(key)

@@ -26,7 +26,7 @@ import optax
 
 from stac_brax.networks import TanhGaussianPolicy, tanh_gaussian_log_prob_pre_tanh, tanh_gaussian_sample
 from stac_brax.replay_buffer import Transition
-from stac_brax.stac import Agent, TrainState, polyak_update, temperature_loss
+from stac_brax.stac import Agent, TrainState, initial_train_fields, polyak_update, temperature_loss
 
 # The update metrics of every baseline (the loop logs them, averaged over a chunk).
 # ``mu``: the mean critic value at the batch's (s, a) over critics and quantiles;
@@ -109,22 +109,9 @@ def build_agent(cfg, obs_size: int, action_size: int, *, critic, td_target: Call
     target_deterministic = not cfg.target_dropout
 
     def init(key):
-        k_actor, k_critic, k_extra = jax.random.split(key, 3)
-        obs = jnp.zeros((1, obs_size), jnp.float32)
-        action = jnp.zeros((1, action_size), jnp.float32)
-        actor_params = policy.init(k_actor, obs, deterministic=True)
-        critic_params = critic.init(k_critic, obs, action, deterministic=True)
-        log_alpha = jnp.log(jnp.asarray(cfg.init_alpha, jnp.float32))
-        fields = dict(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=critic_params,
-            actor_opt_state=actor_opt.init(actor_params),
-            critic_opt_state=critic_opt.init(critic_params),
-            alpha_opt_state=alpha_opt.init(log_alpha),
-            log_alpha=log_alpha,
-            num_updates=jnp.zeros((), jnp.int32),
-        )
+        k_fields, k_extra = jax.random.split(key)
+        fields = initial_train_fields(k_fields, policy, critic, actor_opt, critic_opt, alpha_opt,
+                                      cfg.init_alpha, obs_size, action_size)
         if init_extra is None:
             return TrainState(**fields)
         return init_extra(k_extra, fields)
