@@ -79,7 +79,10 @@ def resume_config(run_dir: str, explicit: dict) -> Config:
         if name == "env":
             import envs
 
-            value = envs.canonical_name(value) if value.lower() != stored.env.lower() else stored.env
+            try:
+                value = envs.canonical_name(value) if value.lower() != stored.env.lower() else stored.env
+            except ValueError as err:
+                raise ConfigError(str(err)) from None
         if getattr(stored, name) != value:
             raise ConfigError(f"--resume {run_dir}: the run has {name}={getattr(stored, name)!r}, "
                               f"not {value!r}; drop --{name} or start a new run")
@@ -98,9 +101,6 @@ def main(argv=None) -> int:
         else:
             runner.train(Config(**args), progress=progress, overwrite=overwrite)
     except ConfigError as err:
-        print(f"train.py: error: {err}", file=sys.stderr)
-        return 2
-    except ValueError as err:  # e.g. an unknown env name given with --resume
         print(f"train.py: error: {err}", file=sys.stderr)
         return 2
     except FloatingPointError as err:
