@@ -45,6 +45,10 @@ def build_parser(explicit_only: bool = False) -> argparse.ArgumentParser:
             parser.add_argument("--hidden", type=_widths, help=help_text + " (e.g. 256,256)",
                                 **_default(f.default, explicit_only))
             continue
+        if f.name == "sweep":
+            parser.add_argument("--sweep", action="append", metavar="NAME=V1,V2,...", help=help_text,
+                                **_default(None, explicit_only))
+            continue
         kind = f.type if isinstance(f.type, type) else eval(f.type, {"Optional": Optional})
         if get_origin(kind) is not None:  # Optional[X]
             kind = next(a for a in get_args(kind) if a is not type(None))
@@ -83,6 +87,8 @@ def resume_config(run_dir: str, explicit: dict) -> Config:
                 value = envs.canonical_name(value) if value.lower() != stored.env.lower() else stored.env
             except ValueError as err:
                 raise ConfigError(str(err)) from None
+        if name == "sweep":
+            value = tuple(value)
         if getattr(stored, name) != value:
             raise ConfigError(f"--resume {run_dir}: the run has {name}={getattr(stored, name)!r}, "
                               f"not {value!r}; drop --{name} or start a new run")
@@ -99,6 +105,7 @@ def main(argv=None) -> int:
             explicit = vars(build_parser(explicit_only=True).parse_args(argv))
             runner.train(resume_config(resume, explicit), progress=progress, resume=resume)
         else:
+            args["sweep"] = tuple(args["sweep"] or ())
             runner.train(Config(**args), progress=progress, overwrite=overwrite)
     except ConfigError as err:
         print(f"train.py: error: {err}", file=sys.stderr)

@@ -22,6 +22,13 @@ UTD 1, and at the column's G where G > 1. Compile time is excluded.
 
 from __future__ import annotations
 
+import os
+import sys
+
+# Run as a script, Python puts benchmarks/ first on sys.path, where benchmarks/envs.py
+# would shadow the envs package: look up imports from the repository root instead.
+sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 import argparse
 import dataclasses
 import time
@@ -150,7 +157,7 @@ def main():
                       num_envs=args.num_envs, start_steps=0, total_steps=10 ** 7, buffer_size=100_000,
                       chunk_steps=args.chunk_steps)
         setup = runner.prepare(base)
-        cfg, env, agent = setup
+        cfg, env, agent, _ = setup
         counts = count_critic_work(agent, env.observation_size, env.action_size, cfg.batch_size)
         row = {"# critic network": counts["networks"], "# critic backprop": counts["backprops"] * utd,
                "# target critic call": counts["target_calls"] * utd}

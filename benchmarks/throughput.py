@@ -11,6 +11,13 @@ Measures, each after its own compilation (compile time reported apart):
 
 from __future__ import annotations
 
+import os
+import sys
+
+# Run as a script, Python puts benchmarks/ first on sys.path, where benchmarks/envs.py
+# would shadow the envs package: look up imports from the repository root instead.
+sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 import argparse
 import dataclasses
 import time
@@ -58,7 +65,7 @@ def main():
                   hidden=tuple(int(w) for w in args.hidden.split(",")), dropout=args.dropout,
                   chunk_steps=args.chunk_steps, eval_episodes=args.eval_episodes,
                   total_steps=10**8, buffer_size=200_000, start_steps=args.batch_size)
-    cfg, env, agent = prepare(base)
+    cfg, env, agent, _ = prepare(base)
     key = jax.random.key(0)
     print(f"env {cfg.env}: obs {env.observation_size}, act {env.action_size}; num_envs {cfg.num_envs}, "
           f"UTD {cfg.utd}, batch {cfg.batch_size}, hidden {cfg.hidden}, dropout {cfg.dropout}, "

@@ -10,6 +10,13 @@ compiler settings; compile time is reported apart.
 
 from __future__ import annotations
 
+import os
+import sys
+
+# Run as a script, Python puts benchmarks/ first on sys.path, where benchmarks/envs.py
+# would shadow the envs package: look up imports from the repository root instead.
+sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 import argparse
 import time
 

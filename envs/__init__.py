@@ -24,6 +24,8 @@ import warnings
 with contextlib.redirect_stdout(io.StringIO()):
     from brax import envs as _brax
 
+import jax
+
 from envs.wrappers import EpisodeWrapper
 
 # The paper's tasks under this project's names, with their Gymnasium ids.
@@ -68,6 +70,20 @@ def make(name: str, episode_length: int = 1000, backend: str = "mjx", **kwargs):
     return EpisodeWrapper(env, episode_length=episode_length)
 
 
+def batch_reset(env):
+    """``reset(keys (B,)) -> State`` with leading axis B for ``env``.
+
+    Envs written for one instance (MJX/Brax) are vmapped; an env that steps a
+    whole batch itself (a host-callback bridge) provides ``batch_reset``.
+    """
+    return env.batch_reset if hasattr(env, "batch_reset") else jax.vmap(env.reset)
+
+
+def batch_step(env):
+    """``step(states, actions (B, action_size)) -> State`` for a batch of ``env`` (see batch_reset)."""
+    return env.batch_step if hasattr(env, "batch_step") else jax.vmap(env.step)
+
+
 @contextlib.contextmanager
 def _quiet_construction():
     """Silences model-loading chatter: Brax's unmaintained-backend UserWarning and
@@ -85,4 +101,4 @@ def _quiet_construction():
         os.close(saved)
 
 
-__all__ = ["PAPER_TASKS", "EpisodeWrapper", "available", "canonical_name", "make"]
+__all__ = ["PAPER_TASKS", "EpisodeWrapper", "available", "batch_reset", "batch_step", "canonical_name", "make"]

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 ALGORITHMS = ("stac", "sac", "droq", "tqc", "topsac", "redq")
+LOOPS = ("fused", "python")
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,12 @@ class Config:
     """Evaluation episodes, run as one batch of separate envs (paper protocol: 1)."""
     seed: int = 0
     """Seed of everything: network init, envs, dropout, sampling."""
+    seeds: int = 1
+    """Independent runs with seeds seed..seed+seeds-1, trained together as one vmapped program."""
+    sweep: tuple = ()
+    """Hyperparameter grid, NAME=V1,V2,... per flag, repeatable (e.g. --sweep beta=0,0.5 --sweep dropout=0,0.01); the values are traced, so the whole grid (times --seeds) is one compiled program."""
+    loop: str = "fused"
+    """fused: act, env step, insert and updates compiled into one scan; python: one jitted call each per vector step (a per-step Python-loop reference for wall-clock comparisons)."""
     beta: Optional[float] = None
     """STAC only: pessimism on the critic's sigma in TD target and policy loss (preset: Table 5)."""
     dropout: Optional[float] = None
@@ -152,6 +159,7 @@ class Config:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
+        d["sweep"] = list(self.sweep)
         return d
 
     @classmethod
@@ -161,8 +169,9 @@ class Config:
         if unknown:
             raise ConfigError(f"unknown config fields: {', '.join(unknown)}")
         d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
+        for name in ("hidden", "sweep"):
+            if name in d:
+                d[name] = tuple(d[name])
         return cls(**d)
 
 
@@ -203,6 +212,10 @@ def validate(cfg: Config) -> None:
         )
     if cfg.seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {cfg.seed}")
+    if not isinstance(cfg.seeds, int) or isinstance(cfg.seeds, bool) or cfg.seeds <= 0:
+        raise ConfigError(f"--seeds must be a positive integer, got {cfg.seeds!r}")
+    if cfg.loop not in LOOPS:
+        raise ConfigError(f"unknown loop '{cfg.loop}'; accepted: {', '.join(LOOPS)}")
     if not cfg.beta >= 0 or not math.isfinite(cfg.beta):
         raise ConfigError(f"--beta must be a finite number >= 0, got {cfg.beta}")
     if not 0.0 <= cfg.dropout < 1.0:

@@ -106,7 +106,7 @@ def load_run(run_dir: Path, episodes: Optional[int] = None, deterministic: bool 
     cfg = dataclasses.replace(cfg, eval_episodes=cfg.eval_episodes if episodes is None else episodes,
                               eval_deterministic=deterministic, buffer_size=1, num_envs=1)
     try:
-        cfg, env, agent = runner.prepare(cfg)
+        cfg, _, agent, env = runner.prepare(cfg)  # evaluation envs, separate from training envs
     except ConfigError as err:
         raise EvaluateError(f"cannot evaluate {run_dir}: {_one_line(err)}") from None
     template = agent.init(jax.random.key(0))

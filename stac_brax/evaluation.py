@@ -59,7 +59,7 @@ def make_evaluate(cfg, env, agent: Agent):
     rollout = make_rollout(env, agent, cfg.eval_episodes, cfg.episode_length, cfg.eval_deterministic)
 
     def evaluate(train: TrainState, key, hparams):
-        traj = rollout(train, key)
+        traj = rollout(train, key, hparams)
         returns = discounted_soft_returns(traj.reward, traj.log_prob, traj.alive, hparams.gamma,
                                           jnp.exp(train.log_alpha))
         return summarize_episodes(episode_stats(traj, returns))
@@ -91,7 +91,7 @@ class Trajectory(NamedTuple):
 
 def make_rollout(env, agent: Agent, episodes: int, horizon: int, deterministic: bool,
                  record_physics: bool = False):
-    """Builds ``rollout(train_state, key) -> Trajectory``: one episode in each of
+    """Builds ``rollout(train_state, key, hparams=None) -> Trajectory``: one episode in each of
     ``episodes`` fresh envs, ``horizon`` steps in one ``lax.scan`` (static shapes).
 
     ``deterministic``: mean action with dropout off, else sampled actions with
@@ -99,17 +99,21 @@ def make_rollout(env, agent: Agent, episodes: int, horizon: int, deterministic: 
     state's qpos/qvel of every step (the env must be MJX-backed).
     """
 
-    def rollout(train: TrainState, key) -> Trajectory:
+    # Imported here, not at module level: ``python -m stac_brax.evaluate`` must
+    # reach its MUJOCO_GL checks before anything imports mujoco (brax does).
+    import envs
+
+    def rollout(train: TrainState, key, hparams=None) -> Trajectory:
         k_reset, k_steps = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+        state = envs.batch_reset(env)(jax.random.split(k_reset, episodes))
 
         def step(carry, k_act):
             state, alive = carry
-            action = agent.act(train, state.obs, k_act, deterministic=deterministic)
+            action = agent.act(train, state.obs, k_act, deterministic=deterministic, hparams=hparams)
             mu, sigma = agent.critic_value(train, state.obs, action)
             log_prob = agent.log_prob(train, state.obs, action)
             physics = (state.pipeline_state.qpos, state.pipeline_state.qvel) if record_physics else (None, None)
-            next_state = jax.vmap(env.step)(state, action)
+            next_state = envs.batch_step(env)(state, action)
             out = Trajectory(next_state.reward, log_prob, mu, sigma, alive, *physics)
             # After its first done an env auto-resets; masking drops that tail.
             return (next_state, alive * (1.0 - next_state.done)), out

@@ -25,6 +25,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+import envs
 from stac_brax import replay_buffer
 from stac_brax.replay_buffer import ReplayBuffer, Transition
 from stac_brax.stac import Agent
@@ -45,7 +46,7 @@ class LoopState:
 def init_loop_state(cfg, env, agent: Agent, key) -> LoopState:
     """Fresh envs, empty buffer of ``cfg.buffer_capacity`` rows, fresh networks."""
     k_env, k_agent, k_loop = jax.random.split(key, 3)
-    env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
+    env_state = envs.batch_reset(env)(jax.random.split(k_env, cfg.num_envs))
     buffer = replay_buffer.init(cfg.buffer_capacity, env.observation_size, env.action_size)
     return LoopState(
         env_state=env_state,
@@ -74,7 +75,7 @@ def make_chunk(cfg, env, agent: Agent):
     """
     num_envs, action_size = cfg.num_envs, env.action_size
     updates_per_step = cfg.num_envs * cfg.utd
-    step_env = jax.vmap(env.step)
+    step_env = envs.batch_step(env)
     update_metrics = tuple(agent.metric_names)
     chunk_metrics = chunk_metric_names(agent)
 
@@ -95,7 +96,7 @@ def make_chunk(cfg, env, agent: Agent):
         obs = ls.env_state.obs
         warming_up = ls.env_steps < cfg.start_steps
         random_action = jax.random.uniform(k_random, (num_envs, action_size), minval=-1.0, maxval=1.0)
-        policy_action = agent.act(ls.train, obs, k_act)
+        policy_action = agent.act(ls.train, obs, k_act, hparams=ls.hparams)
         action = jnp.where(warming_up, random_action, policy_action)
 
         env_state = step_env(ls.env_state, action)

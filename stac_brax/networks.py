@@ -8,7 +8,7 @@ Pass ``rngs={"dropout": key}`` to ``apply`` when dropout is on.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Sequence, Union
 
 import flax.linen as nn
 import jax
@@ -20,18 +20,38 @@ SIGMA_FLOOR = 1e-4
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
+class MCDropout(nn.Module):
+    """Inverted dropout whose rate may be a traced array (a swept hyperparameter).
+
+    ``flax.linen.Dropout`` needs a Python float rate; this one draws the same
+    Bernoulli keep-mask from the ``dropout`` rng and scales kept units by
+    1/(1-rate). A Python-float rate of 0 skips the mask; a traced rate of 0
+    keeps every unit exactly (x/1).
+    """
+
+    rate: Union[float, jax.Array]
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
+        if deterministic or (isinstance(self.rate, (int, float)) and self.rate == 0.0):
+            return x
+        keep = 1.0 - self.rate
+        mask = jax.random.bernoulli(self.make_rng("dropout"), keep, x.shape)
+        return jax.lax.select(mask, x / keep, jnp.zeros_like(x))
+
+
 class HiddenBlock(nn.Module):
     """[Dense(width), Dropout(rate), LayerNorm, ReLU] for each width."""
 
     widths: Sequence[int]
-    dropout_rate: float
+    dropout_rate: Union[float, jax.Array]
     use_layer_norm: bool = True
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
-        for width in self.widths:
+        for i, width in enumerate(self.widths):
             x = nn.Dense(width)(x)
-            x = nn.Dropout(self.dropout_rate)(x, deterministic=deterministic)
+            x = MCDropout(self.dropout_rate, name=f"Dropout_{i}")(x, deterministic=deterministic)
             if self.use_layer_norm:
                 x = nn.LayerNorm()(x)
             x = nn.relu(x)

@@ -19,10 +19,10 @@ import numpy as np
 
 import envs
 from stac_brax import config as config_lib
-from stac_brax import run_io
+from stac_brax import run_io, sweep
 from stac_brax.config import Config, ConfigError
 from stac_brax.evaluation import make_evaluate
-from stac_brax.loop import init_loop_state, make_chunk
+from stac_brax.loop import LoopState, init_loop_state, make_chunk
 from stac_brax.replay_buffer import buffer_bytes
 from stac_brax.algos import make_agent
 
@@ -34,8 +34,9 @@ class Setup(NamedTuple):
     """A checked, resolved config with its env and agent (nothing compiled yet)."""
 
     cfg: Config
-    env: object
+    env: object  # training envs
     agent: object
+    eval_env: object  # evaluation envs: the same MJX env, separate instances for a host-side env
 
 
 def available_memory_bytes() -> int:
@@ -44,8 +45,12 @@ def available_memory_bytes() -> int:
     return int(psutil.virtual_memory().available)
 
 
-def check_memory(cfg: Config, env) -> None:
-    """Refuses a replay buffer, env batch or eval batch that would not fit in free memory."""
+def check_memory(cfg: Config, env, runs: int = 1) -> None:
+    """Refuses a replay buffer, env batch or eval batch that would not fit in free memory.
+
+    ``runs``: runs trained together (seeds x sweep settings), each with its own
+    buffer, envs and eval batch.
+    """
     per_env = sum(x.size * x.dtype.itemsize for x in
                   jax.tree_util.tree_leaves(jax.eval_shape(env.reset, jax.random.key(0))))
     # Eval keeps per-step reward, log-prob, mu and alive (float32) for every episode.
@@ -57,6 +62,10 @@ def check_memory(cfg: Config, env) -> None:
             2 * per_env + cfg.episode_length * 4 * 4),
     }
     have = available_memory_bytes()
+    if runs > 1 and runs * sum(needs.values()) > MEMORY_FRACTION * have:
+        raise ConfigError(f"{runs} runs (seeds x sweep settings) need {runs * sum(needs.values()) / 2**30:.2f} GiB "
+                          f"for their replay buffers, envs and eval batches, but only {have / 2**30:.2f} GiB is free; "
+                          "lower --buffer_size, --seeds or the sweep")
     if sum(needs.values()) > MEMORY_FRACTION * have:
         what, need = max(needs.items(), key=lambda item: item[1])
         flag = {"replay": "--buffer_size", "batch": "--num_envs", "evaluation": "--eval_episodes"}[what.split()[0]]
@@ -74,38 +83,64 @@ def prepare(cfg: Config) -> Setup:
     env = envs.make(cfg.env, episode_length=cfg.episode_length)
     cfg = cfg.resolved(action_size=env.action_size)
     config_lib.validate(cfg)
-    check_memory(cfg, env)
+    check_memory(cfg, env, runs=len(sweep.runs(cfg)))
     agent = make_agent(cfg, env.observation_size, env.action_size)
-    return Setup(cfg, env, agent)
+    eval_env = env.for_evaluation() if hasattr(env, "for_evaluation") else env
+    return Setup(cfg, env, agent, eval_env)
 
 
 class RunResult(NamedTuple):
     run_dir: Path
-    rows: list
+    rows: list  # metrics rows; with several runs, a list of rows per run
     summary: dict
-    loop_state: object
+    loop_state: object  # with several runs, every leaf but env_steps has a leading run axis
 
 
 class Compiled(NamedTuple):
-    """The run's three compiled programs; each is compiled once and reused."""
+    """The run's three compiled programs; each is compiled once and reused.
 
-    init: object  # key -> LoopState
+    With several runs (``--seeds``/``--sweep``) each is vmapped over the run axis.
+    """
+
+    init: object  # (key, hparams) -> LoopState; keys (R,) and hparams with axis R for several runs
     chunk: object  # LoopState -> (LoopState, metrics); donates its argument
     evaluate: object  # (TrainState, key, hparams) -> metrics
     seconds: float  # compile time of all three
 
 
+def _run_axes():
+    """vmap axes of a batched LoopState: everything per run but the shared step counter.
+
+    Keeping ``env_steps`` unbatched keeps the loop's ``lax.cond``s (warm-up,
+    past total_steps) real branches instead of selects that would run both.
+    """
+    return LoopState(env_state=0, buffer=0, train=0, hparams=0, key=0, env_steps=None)
+
+
 def compile_run(setup: Setup) -> Compiled:
     """Traces and compiles init, chunk and evaluate for ``setup`` (shapes are static)."""
-    cfg, env, agent = setup
+    cfg, env, agent, eval_env = setup
     t0 = time.perf_counter()
-    key = jax.random.key(0)
-    init_fn = jax.jit(lambda k: init_loop_state(cfg, env, agent, k))
-    init = init_fn.lower(key).compile()
-    state_shape = jax.eval_shape(init_fn, key)
-    chunk = jax.jit(make_chunk(cfg, env, agent), donate_argnums=0).lower(state_shape).compile()
-    evaluate = jax.jit(make_evaluate(cfg, env, agent)).lower(
-        state_shape.train, key, state_shape.hparams).compile()
+    specs = sweep.runs(cfg)
+
+    def init_one(k, hparams):
+        return init_loop_state(cfg, env, agent, k).replace(hparams=hparams)
+
+    chunk_one, evaluate_one = make_chunk(cfg, env, agent), make_evaluate(cfg, eval_env, agent)
+    if len(specs) == 1:
+        key, hparams = jax.random.key(0), agent.hparams
+        init_fn, chunk_fn, evaluate_fn = init_one, chunk_one, evaluate_one
+    else:
+        key, hparams = sweep.run_keys(specs), sweep.stacked_hparams(agent.hparams, specs)
+        axes = _run_axes()
+        init_fn = jax.vmap(init_one, out_axes=axes)
+        chunk_fn = jax.vmap(chunk_one, in_axes=(axes,), out_axes=(axes, 0))
+        evaluate_fn = jax.vmap(evaluate_one)
+    init_fn = jax.jit(init_fn)
+    init = init_fn.lower(key, hparams).compile()
+    state_shape = jax.eval_shape(init_fn, key, hparams)
+    chunk = jax.jit(chunk_fn, donate_argnums=0).lower(state_shape).compile()
+    evaluate = jax.jit(evaluate_fn).lower(state_shape.train, key, state_shape.hparams).compile()
     return Compiled(init, chunk, evaluate, time.perf_counter() - t0)
 
 
@@ -138,6 +173,12 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
     ``resume`` continues the run in that directory from its last checkpoint
     (``cfg`` must be the run's stored config); the result equals an
     uninterrupted run's. ``overwrite`` replaces an existing ``out`` directory.
+
+    Several runs (``cfg.seeds`` > 1 or a ``cfg.sweep``) train as one vmapped
+    program; the directory then holds the batch's config, summary and resume
+    state, and one ordinary run directory per run (named by its RunSpec label).
+    A run of a batch that diverges is reported and left out of further rows;
+    the others go on.
     """
     if resume is not None:
         run_dir = Path(resume)
@@ -149,57 +190,97 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
             run_io.check_writable(run_dir, overwrite=overwrite)  # before anything slow
     setup = setup or prepare(cfg)
     cfg = dataclasses.replace(setup.cfg, **{name: getattr(cfg, name) for name in HOST_SIDE_FIELDS})
+    specs = sweep.runs(cfg)
+    batched = len(specs) > 1
     compiled = compiled or compile_run(setup)
     chunk, evaluate = compiled.chunk, compiled.evaluate
 
-    key = jax.random.key(cfg.seed)
-    k_init, k_eval = jax.random.split(key)
-    loop_state = compiled.init(k_init)
+    if batched:
+        keys = sweep.run_keys(specs)
+        k_init, k_eval = jax.vmap(jax.random.split, out_axes=1)(keys)
+        loop_state = compiled.init(k_init, sweep.stacked_hparams(setup.agent.hparams, specs))
+        run_dirs = [run_dir / spec.label for spec in specs]
+    else:
+        k_init, k_eval = jax.random.split(jax.random.key(cfg.seed))
+        loop_state = compiled.init(k_init, setup.agent.hparams)
+        run_dirs = [run_dir]
     state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(loop_state))
     checkpoint_every = cfg.checkpoint_every or default_checkpoint_every(cfg, state_bytes)
     counters = {"env_steps": 0, "next_eval": cfg.eval_every, "eval_index": 0, "next_checkpoint": checkpoint_every,
-                "train_seconds": 0.0, "eval_seconds": 0.0}
-    rows: list[dict] = []
+                "train_seconds": 0.0, "eval_seconds": 0.0, "diverged": {}}
+    rows: list[list[dict]] = [[] for _ in specs]
     if resume is not None:
         loop_state, counters = run_io.restore_run_state(saved, loop_state)
+        counters.setdefault("diverged", {})
         del saved
         # Rows written after the checkpoint are recomputed identically below.
-        rows = [r for r in run_io.read_metrics_csv(run_dir / "metrics.csv")
-                if r["env_steps"] <= counters["env_steps"]] if (run_dir / "metrics.csv").exists() else []
+        rows = [[r for r in run_io.read_metrics_csv(d / "metrics.csv") if r["env_steps"] <= counters["env_steps"]]
+                if (d / "metrics.csv").exists() else [] for d in run_dirs]
     elif write:
         if overwrite and run_dir.exists():
             shutil.rmtree(run_dir)
         run_dir.mkdir(parents=True)
         run_io.write_json(run_dir / "config.json", cfg.to_dict())
+        if batched:
+            for spec, d in zip(specs, run_dirs):
+                d.mkdir()
+                run_io.write_json(d / "config.json", spec.config(cfg).to_dict())
+    diverged = counters["diverged"]  # run label -> message, for runs of a batch that diverged
 
-    bar = _progress_bar(cfg, progress, initial=counters["env_steps"])
+    def per_run(metrics) -> list[dict]:
+        """Device metrics (scalars, or (R,) arrays for a batch) -> one dict of floats per run."""
+        host = jax.device_get(metrics)
+        if not batched:
+            return [{k: float(v) for k, v in host.items()}]
+        return [{k: float(v[i]) for k, v in host.items()} for i in range(len(specs))]
+
+    def check(metrics_per_run: list[dict], env_steps: int) -> None:
+        for spec, metrics in zip(specs, metrics_per_run):
+            if spec.label in diverged:
+                continue
+            message = _nonfinite_message(metrics, env_steps)
+            if message is None:
+                continue
+            if not batched:
+                raise DivergenceError(message)
+            diverged[spec.label] = message
+            print(f"run {spec.label} diverged: {message}; the other runs go on", flush=True)
+        if batched and len(diverged) == len(specs):
+            raise DivergenceError(f"every run diverged; first: {next(iter(diverged.values()))}")
+
+    bar = _progress_bar(cfg, progress, initial=counters["env_steps"], runs=len(specs))
     env_steps = counters["env_steps"]
     while env_steps < cfg.total_steps:
         t = time.perf_counter()
         loop_state, chunk_metrics = chunk(loop_state)
-        chunk_metrics = {k: float(v) for k, v in jax.device_get(chunk_metrics).items()}
+        chunk_metrics = per_run(chunk_metrics)
         new_steps = int(loop_state.env_steps)
         counters["train_seconds"] += time.perf_counter() - t
-        _check_finite(chunk_metrics, new_steps)
+        check(chunk_metrics, new_steps)
         bar.update(new_steps - env_steps)
         env_steps = counters["env_steps"] = new_steps
 
         if env_steps >= counters["next_eval"] or env_steps >= cfg.total_steps:
             t = time.perf_counter()
-            eval_key = jax.random.fold_in(k_eval, counters["eval_index"])
-            eval_metrics = {k: float(v) for k, v in
-                            jax.device_get(evaluate(loop_state.train, eval_key, loop_state.hparams)).items()}
+            eval_key = (jax.vmap(jax.random.fold_in, in_axes=(0, None)) if batched else jax.random.fold_in)(
+                k_eval, counters["eval_index"])
+            eval_metrics = per_run(evaluate(loop_state.train, eval_key, loop_state.hparams))
             counters["eval_seconds"] += time.perf_counter() - t
-            _check_finite(eval_metrics, env_steps)
+            check(eval_metrics, env_steps)
             counters["eval_index"] += 1
             counters["next_eval"] = (env_steps // cfg.eval_every + 1) * cfg.eval_every
-            chunk_metrics.pop("nonfinite_params")
-            rows.append({"env_steps": env_steps, **eval_metrics, **chunk_metrics,
-                         "train_seconds": round(counters["train_seconds"], 3),
-                         "eval_seconds": round(counters["eval_seconds"], 3)})
-            bar.set_postfix(eval_return=f"{eval_metrics['eval_return']:.1f}")
-            if write:
-                run_io.write_metrics_csv(run_dir / "metrics.csv", rows)
+            for spec, run_rows, ev, ch, d in zip(specs, rows, eval_metrics, chunk_metrics, run_dirs):
+                if spec.label in diverged:
+                    continue
+                ch.pop("nonfinite_params")
+                run_rows.append({"env_steps": env_steps, **ev, **ch,
+                                 "train_seconds": round(counters["train_seconds"], 3),
+                                 "eval_seconds": round(counters["eval_seconds"], 3)})
+                if write:
+                    run_io.write_metrics_csv(d / "metrics.csv", run_rows)
+            live = [r[-1]["eval_return"] for spec, r in zip(specs, rows) if r and spec.label not in diverged]
+            if live:
+                bar.set_postfix(eval_return=f"{np.mean(live):.1f}")
         if write and (env_steps >= counters["next_checkpoint"] or env_steps >= cfg.total_steps):
             counters["next_checkpoint"] = (env_steps // checkpoint_every + 1) * checkpoint_every
             run_io.save_run_state(run_dir / run_io.RESUME_FILE, loop_state, counters)
@@ -207,47 +288,82 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
 
     train_seconds, eval_seconds = counters["train_seconds"], counters["eval_seconds"]
     total_seconds = train_seconds + eval_seconds
-    summary = {
-        "env_steps": env_steps,
-        "final_eval_return": rows[-1]["eval_return"],
-        "final_eval_return_std": rows[-1]["eval_return_std"],
-        "mean_eval_return": float(np.mean([r["eval_return"] for r in rows])),
+    timing = {
         "compile_seconds": round(compiled.seconds, 2),
         "train_seconds": round(train_seconds, 2),
         "eval_seconds": round(eval_seconds, 2),
         "eval_fraction": round(eval_seconds / max(total_seconds, 1e-9), 4),
-        "env_steps_per_second": round(env_steps / max(train_seconds, 1e-9), 1),
-        "updates": int(loop_state.train.num_updates),
         "checkpoint_every": checkpoint_every,
     }
-    if write:
-        run_io.save_checkpoint(run_dir / "checkpoint.msgpack", loop_state.train)
-        run_io.write_json(run_dir / "summary.json", summary)
-        run_io.plot_learning_curve(rows, run_dir / "learning_curve.png", f"{cfg.algo.upper()} on {cfg.env}")
+    summaries = []
+    for spec, run_rows in zip(specs, rows):
+        train_state = (jax.tree_util.tree_map(lambda x: x[spec.index], loop_state.train)
+                       if batched else loop_state.train)
+        summary = {"env_steps": env_steps, **_return_summary(run_rows), **timing,
+                   "env_steps_per_second": round(len(specs) * env_steps / max(train_seconds, 1e-9), 1),
+                   "updates": int(train_state.num_updates)}
+        if batched:
+            summary = {"label": spec.label, "seed": spec.seed, **dict(spec.settings), **summary,
+                       "runs_in_batch": len(specs)}
+            if spec.label in diverged:
+                summary["diverged"] = diverged[spec.label]
+        summaries.append(summary)
+        if write:
+            d = run_dirs[spec.index]
+            if spec.label not in diverged:
+                run_io.save_checkpoint(d / "checkpoint.msgpack", train_state)
+            run_io.write_json(d / "summary.json", summary)
+            if run_rows:
+                run_io.plot_learning_curve(run_rows, d / "learning_curve.png",
+                                           f"{cfg.algo.upper()} on {cfg.env}" + (f" ({spec.label})" if batched else ""))
+    if batched:
+        summary = {"runs": len(specs), "env_steps": env_steps, **timing,
+                   "env_steps_per_second": summaries[0]["env_steps_per_second"],
+                   "diverged": sorted(diverged), "per_run": summaries}
+        if write:
+            run_io.write_json(run_dir / "summary.json", summary)
+            from stac_brax import report
+
+            report.plot_batch(run_dir, run_dir / "learning_curves.png")
+        result_rows = rows
+    else:
+        summary, result_rows = summaries[0], rows[0]
     if progress:
+        finals = [s["final_eval_return"] for s in summaries if "diverged" not in s and s["final_eval_return"] is not None]
+        final_text = (f"final eval return {finals[0]:.1f}" if not batched else
+                      f"{len(specs)} runs, final eval return {np.mean(finals):.1f} +- {np.std(finals):.1f}"
+                      if finals else "every run diverged")
         print(
-            f"done: {env_steps} transitions, final eval return {summary['final_eval_return']:.1f}; "
-            f"compile {summary['compile_seconds']:.0f}s, train {summary['train_seconds']:.0f}s "
-            f"({summary['env_steps_per_second']:.0f} env-steps/s), eval {summary['eval_seconds']:.0f}s "
-            f"({100 * summary['eval_fraction']:.1f}% of run time)"
+            f"done: {env_steps} transitions, {final_text}; "
+            f"compile {timing['compile_seconds']:.0f}s, train {timing['train_seconds']:.0f}s "
+            f"({summary['env_steps_per_second']:.0f} env-steps/s), eval {timing['eval_seconds']:.0f}s "
+            f"({100 * timing['eval_fraction']:.1f}% of run time)"
             + (f"; run directory {run_dir}" if write else "")
         )
-    return RunResult(run_dir, rows, summary, loop_state)
+    return RunResult(run_dir, result_rows, summary, loop_state)
 
 
-def _check_finite(metrics: dict, env_steps: int) -> None:
-    """Raises DivergenceError naming the first non-finite metric (or parameters)."""
+def _return_summary(rows: list[dict]) -> dict:
+    if not rows:
+        return {"final_eval_return": None, "final_eval_return_std": None, "mean_eval_return": None}
+    return {"final_eval_return": rows[-1]["eval_return"], "final_eval_return_std": rows[-1]["eval_return_std"],
+            "mean_eval_return": float(np.mean([r["eval_return"] for r in rows]))}
+
+
+def _nonfinite_message(metrics: dict, env_steps: int) -> Optional[str]:
+    """Names the first non-finite metric (or the parameters), None if all are finite."""
     if metrics.get("nonfinite_params", 0.0) != 0.0:
-        raise DivergenceError(f"network parameters became non-finite before {env_steps} transitions; "
-                              "run stopped, last good checkpoint kept")
+        return (f"network parameters became non-finite before {env_steps} transitions; "
+                "run stopped, last good checkpoint kept")
     for name, value in metrics.items():
         if not math.isfinite(value):
-            raise DivergenceError(f"{name} became {value} before {env_steps} transitions; "
-                                  "run stopped, last good checkpoint kept")
+            return f"{name} became {value} before {env_steps} transitions; run stopped, last good checkpoint kept"
+    return None
 
 
-def _progress_bar(cfg: Config, enabled: bool, initial: int = 0):
+def _progress_bar(cfg: Config, enabled: bool, initial: int = 0, runs: int = 1):
     from tqdm.auto import tqdm
 
+    desc = f"{cfg.algo} {cfg.env}" + (f" x{runs} runs" if runs > 1 else "")
     return tqdm(total=cfg.total_steps, initial=initial, unit="step", unit_scale=True, disable=not enabled,
-                desc=f"{cfg.algo} {cfg.env}", dynamic_ncols=True)
+                desc=desc, dynamic_ncols=True)

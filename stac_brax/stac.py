@@ -38,6 +38,8 @@ class STACHyperparams:
     beta: jax.Array
     polyak: jax.Array
     target_entropy: jax.Array
+    # None: the static cfg.dropout (no mask drawn when 0); an array: a swept, traced rate.
+    dropout: Optional[jax.Array] = None
 
 
 @flax.struct.dataclass
@@ -67,7 +69,7 @@ class Agent(NamedTuple):
     """
 
     init: Callable  # key -> TrainState
-    act: Callable  # (TrainState, obs (n, obs_dim), key, deterministic) -> action (n, act_dim)
+    act: Callable  # (TrainState, obs (n, obs_dim), key, deterministic, hparams) -> action (n, act_dim)
     update: Callable  # (TrainState, Transition (b, ...), key, hparams) -> (TrainState, metrics)
     critic_value: Callable  # (TrainState, obs, action) -> (mu, sigma) (baselines: mean, spread), dropout off
     log_prob: Callable  # (TrainState, obs, action) -> log pi(action|obs), dropout off
@@ -152,16 +154,22 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         return TrainState(**initial_train_fields(key, policy, critic, actor_opt, critic_opt, alpha_opt,
                                                  cfg.init_alpha, obs_size, action_size))
 
-    def sample_action(actor_params, obs, key):
+    def networks(hp):
+        """Policy and critic with the run's dropout rate: static, or traced when swept."""
+        if hp is None or hp.dropout is None:
+            return policy, critic
+        return policy.clone(dropout_rate=hp.dropout), critic.clone(dropout_rate=hp.dropout)
+
+    def sample_action(actor_params, obs, key, hp):
         k_drop, k_noise = jax.random.split(key)
-        mean, log_std = policy.apply(actor_params, obs, deterministic=False, rngs={"dropout": k_drop})
+        mean, log_std = networks(hp)[0].apply(actor_params, obs, deterministic=False, rngs={"dropout": k_drop})
         return tanh_gaussian_sample(mean, log_std, k_noise)
 
-    def act(state: TrainState, obs, key, deterministic: bool = False):
+    def act(state: TrainState, obs, key, deterministic: bool = False, hparams=None):
         if deterministic:
             mean, _ = policy.apply(state.actor_params, obs, deterministic=True)
             return jnp.tanh(mean)
-        return sample_action(state.actor_params, obs, key)[0]
+        return sample_action(state.actor_params, obs, key, hparams)[0]
 
     def critic_value(state: TrainState, obs, action):
         return critic.apply(state.critic_params, obs, action, deterministic=True)
@@ -174,8 +182,8 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
 
     def td_target(state: TrainState, batch: Transition, next_action_key, target_dropout_key, hp):
         """Eq. 15 for a batch (b,): the lagged critic at a' ~ pi(.|s'), gradient stopped."""
-        next_action, next_log_prob = sample_action(state.actor_params, batch.next_obs, next_action_key)
-        next_mu, next_sigma = critic.apply(
+        next_action, next_log_prob = sample_action(state.actor_params, batch.next_obs, next_action_key, hp)
+        next_mu, next_sigma = networks(hp)[1].apply(
             state.target_critic_params, batch.next_obs, next_action,
             deterministic=target_deterministic, rngs={"dropout": target_dropout_key},
         )
@@ -187,9 +195,10 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         k_next, k_target, k_critic, k_actor, k_actor_critic = jax.random.split(key, 5)
         alpha = jnp.exp(state.log_alpha)
         target = td_target(state, batch, k_next, k_target, hp)
+        critic_ = networks(hp)[1]
 
         def critic_loss_fn(params):
-            mu, sigma = critic.apply(params, batch.obs, batch.action, deterministic=False,
+            mu, sigma = critic_.apply(params, batch.obs, batch.action, deterministic=False,
                                      rngs={"dropout": k_critic})
             return gaussian_nll(mu, sigma, target), (mu, sigma)
 
@@ -201,8 +210,8 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
 
         # Policy improvement against the freshly updated critic (Algorithm 1 order).
         def actor_loss_fn(params):
-            action, log_prob_ = sample_action(params, batch.obs, k_actor)
-            q_mu, q_sigma = critic.apply(critic_params, batch.obs, action, deterministic=False,
+            action, log_prob_ = sample_action(params, batch.obs, k_actor, hp)
+            q_mu, q_sigma = critic_.apply(critic_params, batch.obs, action, deterministic=False,
                                          rngs={"dropout": k_actor_critic})
             return policy_objective(log_prob_, q_mu, q_sigma, hp.beta, alpha), log_prob_
 

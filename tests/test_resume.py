@@ -83,7 +83,7 @@ def test_kill_9_mid_run_leaves_loadable_files_and_resume_completes(tiny_setup, t
     # Whatever moment the kill hit, both files parse.
     rows = run_io.read_metrics_csv(out / "metrics.csv")
     assert rows and all(np.isfinite(list(r.values())).all() for r in rows)
-    setup = runner.Setup(cfg, tiny_setup.env, tiny_setup.agent)
+    setup = tiny_setup._replace(cfg=cfg)
     template = jax.eval_shape(lambda k: runner.init_loop_state(cfg, setup.env, setup.agent, k), jax.random.key(0))
     template = jax.tree_util.tree_map(lambda x: jax.numpy.zeros(x.shape, x.dtype)
                                       if not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)

@@ -120,7 +120,7 @@ def build_agent(cfg, obs_size: int, action_size: int, *, critic, td_target: Call
         mean, log_std = policy.apply(actor_params, obs, deterministic=True)
         return tanh_gaussian_sample(mean, log_std, key)
 
-    def act(state, obs, key, deterministic: bool = False):
+    def act(state, obs, key, deterministic: bool = False, hparams=None):  # no policy dropout: hparams unused
         if deterministic:
             mean, _ = policy.apply(state.actor_params, obs, deterministic=True)
             return jnp.tanh(mean)

@@ -1,0 +1,90 @@
+"""Seeds vmapped into one program against the same seeds run one after another.
+
+    python benchmarks/seeds.py --env halfcheetah --seeds 5 --num_envs 16 --chunks 3
+
+Both sides run the real compiled chunk of the trainer (act, env step, buffer
+insert, UTD-1 updates), past the warm-up, with the same config:
+  sequential  one single-seed program, run for --chunks chunks per seed, seed after seed
+  vmapped     one program over all --seeds runs (``--seeds N``), --chunks chunks
+Reported: total env-steps/s over all seeds (transitions of every seed / wall
+time) of each, and their ratio; compile times are printed apart.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# Run as a script, Python puts benchmarks/ first on sys.path, where benchmarks/envs.py
+# would shadow the envs package: look up imports from the repository root instead.
+sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+import argparse
+import dataclasses
+import time
+
+import jax
+
+from stac_brax import sweep
+from stac_brax.config import Config
+from stac_brax.runner import compile_run, prepare
+
+
+def timed_chunks(cfg: Config, compiled, keys, hparams, chunks: int, runs: int) -> tuple:
+    """(seconds of ``chunks`` chunks after the warm-up, transitions in them over all runs)."""
+    ls = compiled.init(keys, hparams)
+    # Past the warm-up: every timed vector step runs its num_envs updates.
+    while int(ls.env_steps) < cfg.start_steps + cfg.steps_per_chunk * cfg.num_envs:
+        ls, m = compiled.chunk(ls)
+    jax.block_until_ready(m)
+    start = int(ls.env_steps)
+    t = time.perf_counter()
+    for _ in range(chunks):
+        ls, m = compiled.chunk(ls)
+    jax.block_until_ready(m)
+    return time.perf_counter() - t, (int(ls.env_steps) - start) * runs
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="halfcheetah")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--num_envs", type=int, default=16)
+    p.add_argument("--hidden", default="256,256")
+    p.add_argument("--batch_size", type=int, default=256)
+    p.add_argument("--chunk_steps", type=int, default=1024)
+    p.add_argument("--chunks", type=int, default=3, help="timed chunks per seed after warm-up")
+    args = p.parse_args()
+
+    base = Config(env=args.env, num_envs=args.num_envs, batch_size=args.batch_size, chunk_steps=args.chunk_steps,
+                  hidden=tuple(int(w) for w in args.hidden.split(",")), total_steps=10**8, buffer_size=100_000,
+                  start_steps=args.batch_size)
+    print(f"env {args.env}, num_envs {args.num_envs}, hidden {args.hidden}, batch {args.batch_size}, UTD 1, "
+          f"{args.seeds} seeds, {args.chunks} chunks of {args.chunk_steps} transitions per seed")
+
+    setup = prepare(base)
+    compiled = compile_run(setup)
+    seq_seconds, seq_steps = 0.0, 0
+    for seed in range(args.seeds):
+        k_init = jax.random.split(jax.random.key(seed))[0]
+        seconds, steps = timed_chunks(setup.cfg, compiled, k_init, setup.agent.hparams, args.chunks, 1)
+        seq_seconds += seconds
+        seq_steps += steps
+    seq_rate = seq_steps / seq_seconds
+    print(f"sequential: {seq_rate:8.1f} env-steps/s total (one single-seed program, seeds one after another; "
+          f"compile {compiled.seconds:.0f}s)")
+
+    setup = prepare(dataclasses.replace(base, seeds=args.seeds))
+    compiled = compile_run(setup)
+    specs = sweep.runs(setup.cfg)
+    k_init = jax.vmap(jax.random.split, out_axes=1)(sweep.run_keys(specs))[0]
+    seconds, steps = timed_chunks(setup.cfg, compiled, k_init, sweep.stacked_hparams(setup.agent.hparams, specs),
+                                  args.chunks, len(specs))
+    vmap_rate = steps / seconds
+    print(f"vmapped   : {vmap_rate:8.1f} env-steps/s total (one program over {len(specs)} seeds; "
+          f"compile {compiled.seconds:.0f}s)")
+    print(f"ratio     : {vmap_rate / seq_rate:8.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""Tables and figures over many runs: the paper's Tables 1-2 and Figures 5-16.
+
+    python -m stac_brax.report RUN_DIR [RUN_DIR ...] [--out DIR]
+
+A RUN_DIR is a run directory (config.json + metrics.csv) or a directory
+holding run directories (a ``--seeds``/``--sweep`` batch, or a folder of
+runs); every run found is used. Runs are grouped into cells by env and by
+*setting*: the algorithm plus every config field that varies between runs of
+that algorithm on that env (e.g. beta and dropout in a sweep); runs that
+differ only in seed are the seeds of one cell.
+
+Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
+  table1_final_return.{md,csv}   final eval return, mean +- std over seeds
+  table2_mean_return.{md,csv}    eval return averaged over the whole run, mean +- std over seeds
+  returns_<env>.png              eval return against transitions, mean with shaded std over seeds
+  value_error_<env>.png          value-estimation error (critic mu minus realised soft return)
+One row per env, one column per setting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from stac_brax import run_io
+from stac_brax.config import ConfigError
+
+# Config fields that never make two runs different settings.
+_NOT_SETTINGS = {"seed", "seeds", "sweep", "out", "checkpoint_every", "chunk_steps"}
+
+
+class Run(NamedTuple):
+    path: Path
+    config: dict
+    rows: list  # metrics.csv rows (floats)
+
+
+def find_runs(paths) -> list:
+    """Every run directory at or directly below each path (batches expand into their runs)."""
+    runs = []
+    for path in map(Path, paths):
+        if not path.is_dir():
+            raise ConfigError(f"{path} is not a directory")
+        candidates = [path] if (path / "metrics.csv").is_file() else sorted(
+            p for p in path.iterdir() if (p / "metrics.csv").is_file() and (p / "config.json").is_file())
+        if not candidates:
+            raise ConfigError(f"{path} holds no run directory (no metrics.csv in it or its subdirectories)")
+        for run_dir in candidates:
+            rows = run_io.read_metrics_csv(run_dir / "metrics.csv")
+            if not rows:  # a run that diverged before its first evaluation
+                continue
+            runs.append(Run(run_dir, run_io.load_config(run_dir).to_dict(), rows))
+    return runs
+
+
+def _setting_label(config: dict, varying: list) -> str:
+    parts = [config["algo"].upper()]
+    parts += [f"{name}={config[name]:g}" if isinstance(config[name], float) else f"{name}={config[name]}"
+              for name in varying]
+    return " ".join(parts)
+
+
+def group_runs(runs: list) -> dict:
+    """{env: {setting label: [Run, ...]}}, settings labelled by the fields that vary."""
+    by_env_algo = defaultdict(list)
+    for run in runs:
+        by_env_algo[(run.config["env"], run.config["algo"])].append(run)
+    cells = defaultdict(dict)
+    for (env, _), group in sorted(by_env_algo.items()):
+        names = sorted(set().union(*[r.config for r in group]) - _NOT_SETTINGS)
+        varying = [n for n in names if len({repr(r.config.get(n)) for r in group}) > 1]
+        for run in group:
+            cells[env].setdefault(_setting_label(run.config, varying), []).append(run)
+    return dict(cells)
+
+
+def _mean_std(values) -> tuple:
+    values = np.asarray(values, dtype=float)
+    return float(np.mean(values)), float(np.std(values)), len(values)
+
+
+def tables(cells: dict) -> dict:
+    """{"final": {env: {setting: (mean, std, n)}}, "average": ...} over each cell's seeds."""
+    final = {env: {label: _mean_std([r.rows[-1]["eval_return"] for r in runs]) for label, runs in by_setting.items()}
+             for env, by_setting in cells.items()}
+    average = {env: {label: _mean_std([np.mean([row["eval_return"] for row in r.rows]) for r in runs])
+                     for label, runs in by_setting.items()} for env, by_setting in cells.items()}
+    return {"final": final, "average": average}
+
+
+def table_markdown(table: dict, title: str) -> str:
+    columns = sorted({label for row in table.values() for label in row})
+    lines = [f"**{title}** (mean +- std over seeds; n = seeds)", "",
+             "| env | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for env, row in sorted(table.items()):
+        cells = [f"{row[c][0]:.1f} +- {row[c][1]:.1f} (n={row[c][2]})" if c in row else "" for c in columns]
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table_csv(table: dict) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["env", "setting", "mean", "std", "seeds"])
+    for env, row in sorted(table.items()):
+        for label, (mean, std, n) in sorted(row.items()):
+            writer.writerow([env, label, f"{mean:.4f}", f"{std:.4f}", n])
+    return buf.getvalue()
+
+
+def curves(runs: list, metric: str) -> tuple:
+    """(steps, mean, std) of ``metric`` over the runs, on the eval points all runs share."""
+    shared = sorted(set.intersection(*[{r["env_steps"] for r in run.rows} for run in runs]))
+    values = np.array([[{r["env_steps"]: r[metric] for r in run.rows}[s] for s in shared] for run in runs])
+    return np.asarray(shared), values.mean(axis=0), values.std(axis=0)
+
+
+def plot_cells(by_setting: dict, metric: str, path: Path, title: str, ylabel: str) -> None:
+    """One line per setting: the mean over its seeds with a shaded +-std band."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5, 4.2))
+    ax = fig.subplots()
+    for label, runs in sorted(by_setting.items()):
+        steps, mean, std = curves(runs, metric)
+        line, = ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
+    if metric.startswith("value_error"):
+        ax.axhline(0.0, color="black", linewidth=0.8)
+    ax.set_xlabel("transitions")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    run_io.atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_batch(batch_dir: Path, path: Path) -> None:
+    """The return curves of one ``--seeds``/``--sweep`` batch directory (one figure)."""
+    cells = group_runs(find_runs([batch_dir]))
+    for env, by_setting in cells.items():
+        plot_cells(by_setting, "eval_return", path, f"{env}: eval return", "episode return")
+
+
+def write_report(paths, out: Path) -> list:
+    """Writes the tables and figures of the runs under ``paths`` to ``out``; returns the files."""
+    cells = group_runs(find_runs(paths))
+    out.mkdir(parents=True, exist_ok=True)
+    both = tables(cells)
+    written = []
+    for key, stem, title in (("final", "table1_final_return", "Table 1: final eval return"),
+                             ("average", "table2_mean_return", "Table 2: eval return averaged over the run")):
+        for suffix, text in ((".md", table_markdown(both[key], title)), (".csv", table_csv(both[key]))):
+            run_io.atomic_write_text(out / f"{stem}{suffix}", text)
+            written.append(out / f"{stem}{suffix}")
+    for env, by_setting in cells.items():
+        for metric, stem, ylabel in (("eval_return", "returns", "episode return"),
+                                     ("value_error", "value_error", "value error (mu - realised soft return)")):
+            path = out / f"{stem}_{env}.png"
+            plot_cells(by_setting, metric, path, f"{env}: {ylabel}", ylabel)
+            written.append(path)
+    return written
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m stac_brax.report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    parser.add_argument("--out", help="output directory (default: RUN_DIR/report of the first RUN_DIR)")
+    args = parser.parse_args(argv)
+    try:
+        out = Path(args.out) if args.out else Path(args.run_dirs[0]) / "report"
+        written = write_report(args.run_dirs, out)
+    except ConfigError as err:
+        print(f"report: error: {err}", file=sys.stderr)
+        return 2
+    for path in written:
+        if path.suffix == ".md":
+            print(path.read_text())
+    print(f"wrote {len(written)} files to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
