@@ -180,6 +180,12 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
     A run of a batch that diverges is reported and left out of further rows;
     the others go on.
     """
+    if cfg.loop == "python":
+        # The per-step reference loop compiles its own (per-call) programs.
+        from stac_brax import python_loop
+
+        return python_loop.train(cfg, out=out, progress=progress, setup=setup, write=write,
+                                 overwrite=overwrite, resume=resume)
     if resume is not None:
         run_dir = Path(resume)
         run_io.check_resumable(run_dir)
