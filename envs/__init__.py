@@ -5,10 +5,15 @@ Every env returned here has ``reset(rng) -> State`` and
 in [-1, 1]^action_size, and is wrapped in :class:`envs.wrappers.EpisodeWrapper`
 (1000-step time limit, auto-reset, termination kept apart from truncation).
 
-Names: the paper's six MuJoCo tasks (``ant``, ``halfcheetah``, ``hopper``,
-``humanoid``, ``inverted_double_pendulum``, ``walker2d``), their Gymnasium ids
-as aliases (``Hopper-v4``...), and any other Brax env name. For now the six
-tasks are Brax's own MJX-backed envs.
+Names:
+  * the paper's six tasks ``ant``, ``halfcheetah``, ``hopper``, ``humanoid``,
+    ``inverted_double_pendulum``, ``walker2d``: Gymnasium MuJoCo-v4 written on
+    MJX (envs/gym_v4.py, docs/envs.md), with their Gymnasium ids as aliases
+    (``Hopper-v4``...);
+  * faster variants that are NOT v4-equivalent (``humanoid_fast``..., see
+    ``envs.gym_v4.VARIANTS``);
+  * Brax's stock envs as ``brax:<name>`` (``brax:humanoid``), and under their
+    plain name where it does not collide with the above (``inverted_pendulum``).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 import jax
 
+from envs import gym_v4
 from envs.wrappers import EpisodeWrapper
 
 # The paper's tasks under this project's names, with their Gymnasium ids.
@@ -38,21 +44,53 @@ PAPER_TASKS = {
     "walker2d": "Walker2d-v4",
 }
 _GYM_ALIASES = {gym_id.lower(): name for name, gym_id in PAPER_TASKS.items()}
+BRAX_PREFIX = "brax:"
+GYM_PREFIX = "gym:"
+# The paper's Box2D tasks have no JAX implementation: Gymnasium's own envs, stepped
+# through the host-callback bridge (envs/gym_bridge.py) under their plain ids.
+BRIDGED_TASKS = ("BipedalWalker-v3", "BipedalWalkerHardcore-v3")
+_BRIDGED = {gym_id.lower(): gym_id for gym_id in BRIDGED_TASKS}
+
+
+def _own_tasks() -> dict:
+    """This project's MJX tasks: name -> (class, physics-option overrides)."""
+    tasks = {name: (cls, {}) for name, cls in gym_v4.TASKS.items()}
+    tasks.update(gym_v4.VARIANTS)
+    return tasks
 
 
 def available() -> list[str]:
     """All names :func:`make` accepts (aliases excluded), sorted."""
-    return sorted(set(PAPER_TASKS) | set(_brax._envs))
+    brax_names = set(_brax._envs)
+    own = set(_own_tasks())
+    return sorted(own | (brax_names - own) | {BRAX_PREFIX + n for n in brax_names} | set(BRIDGED_TASKS))
 
 
 def canonical_name(name: str) -> str:
-    """Maps an alias (e.g. ``Hopper-v4``) to its env name; raises ValueError if unknown."""
+    """Maps an alias (e.g. ``Hopper-v4``) to its env name; raises ValueError if unknown.
+
+    ``gym:<id>`` names any registered Gymnasium env (run through the bridge).
+    """
     key = name.lower()
     if key in _GYM_ALIASES:
         return _GYM_ALIASES[key]
+    if key in _BRIDGED:
+        return _BRIDGED[key]
+    if name.startswith(GYM_PREFIX):
+        from envs import gym_bridge
+
+        if gym_bridge.is_gym_id(name[len(GYM_PREFIX):]):
+            return name
+        raise ValueError(f"unknown Gymnasium env '{name[len(GYM_PREFIX):]}' (after '{GYM_PREFIX}'); "
+                         "see gymnasium.envs.registry")
     if name in available():
         return name
-    raise ValueError(f"unknown env '{name}'; accepted: {', '.join(available())}")
+    raise ValueError(f"unknown env '{name}'; accepted: {', '.join(available())}, or gym:<Gymnasium id>")
+
+
+def is_host_env(name: str) -> bool:
+    """Whether ``name`` (canonical) is stepped on the host by the Gymnasium bridge."""
+    return name in BRIDGED_TASKS or name.startswith(GYM_PREFIX)
 
 
 def make(name: str, episode_length: int = 1000, backend: str = "mjx", **kwargs):
@@ -61,12 +99,27 @@ def make(name: str, episode_length: int = 1000, backend: str = "mjx", **kwargs):
     Args:
       name: an env name or alias (see :func:`available`).
       episode_length: time limit in env steps; reaching it is truncation.
-      backend: Brax physics backend for Brax envs (``mjx`` by default).
-      **kwargs: passed to the env constructor.
+      backend: Brax physics backend for Brax envs (``mjx`` by default); this
+        project's tasks are MJX only.
+      **kwargs: passed to the env constructor (for this project's tasks: the
+        physics options ``solver``, ``iterations``, ``ls_iterations``,
+        ``integrator``; ``use_contact_forces`` for ant; for Gymnasium envs
+        ``callback="pure"`` makes the bridge vmappable, see envs/gym_bridge.py).
     """
     name = canonical_name(name)
+    if is_host_env(name):
+        from envs import gym_bridge
+
+        return gym_bridge.make(name.removeprefix(GYM_PREFIX), episode_length=episode_length, **kwargs)
+    own = _own_tasks()
     with _quiet_construction():
-        env = _brax.get_environment(name, backend=backend, **kwargs)
+        if name in own:
+            if backend != "mjx":
+                raise ValueError(f"env '{name}' is MJX only, got backend '{backend}'")
+            cls, options = own[name]
+            env = cls(**{**options, **kwargs})
+        else:
+            env = _brax.get_environment(name.removeprefix(BRAX_PREFIX), backend=backend, **kwargs)
     return EpisodeWrapper(env, episode_length=episode_length)
 
 
@@ -101,4 +154,7 @@ def _quiet_construction():
         os.close(saved)
 
 
-__all__ = ["PAPER_TASKS", "EpisodeWrapper", "available", "batch_reset", "batch_step", "canonical_name", "make"]
+__all__ = [
+    "BRAX_PREFIX", "BRIDGED_TASKS", "GYM_PREFIX", "PAPER_TASKS", "EpisodeWrapper", "available", "batch_reset",
+    "batch_step", "canonical_name", "is_host_env", "make",
+]

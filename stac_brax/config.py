@@ -123,7 +123,9 @@ class Config:
     # -- derived values -------------------------------------------------------
     @property
     def preset(self) -> Optional[EnvPreset]:
-        return PRESETS.get(self.env)
+        """Table 5's values for the env's task; faster variants (``hopper_fast``) and
+        Brax's versions (``brax:hopper``) of a paper task take that task's."""
+        return PRESETS.get(self.env) or PRESETS.get(self.env.removeprefix("brax:").removesuffix("_fast"))
 
     @property
     def steps_per_chunk(self) -> int:

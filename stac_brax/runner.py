@@ -80,7 +80,12 @@ def prepare(cfg: Config) -> Setup:
     except ValueError as err:
         raise ConfigError(str(err)) from None
     config_lib.validate(cfg.resolved(action_size=1))
-    env = envs.make(cfg.env, episode_length=cfg.episode_length)
+    # A batch of runs vmaps the env step: the Gymnasium bridge then needs its vmappable callback.
+    options = {"callback": "pure"} if envs.is_host_env(cfg.env) and sweep.num_runs(cfg) > 1 else {}
+    try:
+        env = envs.make(cfg.env, episode_length=cfg.episode_length, **options)
+    except ValueError as err:  # e.g. a Gymnasium env with a discrete action space
+        raise ConfigError(str(err)) from None
     cfg = cfg.resolved(action_size=env.action_size)
     config_lib.validate(cfg)
     check_memory(cfg, env, runs=len(sweep.runs(cfg)))
@@ -187,6 +192,9 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         return python_loop.train(cfg, out=out, progress=progress, setup=setup, write=write,
                                  overwrite=overwrite, resume=resume)
     if resume is not None:
+        if envs.is_host_env(envs.canonical_name(cfg.env)):
+            raise ConfigError(f"--resume: {cfg.env} runs on the host through Gymnasium, whose envs cannot be "
+                              "restored to a checkpoint; start a new run")
         run_dir = Path(resume)
         run_io.check_resumable(run_dir)
         saved = run_io.read_run_state(run_dir / run_io.RESUME_FILE)  # a corrupt file fails before compiling

@@ -43,11 +43,35 @@ def run_cli(*args, timeout=600):
         (["--checkpoint_every", "0"], "--checkpoint_every must be a positive integer"),
         (["--no_such_flag", "1"], "unrecognized arguments: --no_such_flag"),
         (["--out", "{tmp}/a_file/run"], "cannot be created"),
+        (["--env", "gym:CartPole-v1"], "Discrete action space"),
+        (["--env", "gym:NoSuchEnv-v0"], "unknown Gymnasium env 'NoSuchEnv-v0'"),
+        (["--seeds", "0"], "--seeds must be a positive integer"),
+        (["--sweep", "lr=0.1,0.2"], "--sweep lr: not sweepable"),
+        (["--sweep", "dropout=0,2"], "--dropout must be in [0, 1)"),
+        (["--loop", "jit"], "unknown loop 'jit'"),
     ],
 )
-def test_bad_input_is_one_line_nonzero_no_traceback(args, message, tmp_path):
+def test_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys):
+    # In-process (train.main is the whole CLI): a subprocess per case would spend
+    # most of its time importing jax; test_bad_input_in_a_real_process covers that path.
+    import train
+
     (tmp_path / "a_file").write_text("not a directory")
-    result = run_cli(*[a.format(tmp=tmp_path) for a in args], timeout=120)
+    try:
+        code = train.main([a.format(tmp=tmp_path) for a in args])
+    except SystemExit as exit_:  # argparse's own errors
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0], err
+    assert not list(tmp_path.glob("runs*"))
+
+
+@pytest.mark.parametrize("args, message", [(["--env", "nope"], "unknown env 'nope'"),
+                                           (["--sweep", "lr=0.1"], "--sweep lr: not sweepable")])
+def test_bad_input_in_a_real_process_is_one_line_no_traceback(args, message):
+    result = run_cli(*args, timeout=120)
     assert result.returncode == 2, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0], result.stderr

@@ -77,3 +77,15 @@ def test_names_and_aliases():
     with pytest.raises(ValueError, match="accepted: .*humanoid"):
         envs.canonical_name("no-such-env")
     assert set(envs.PAPER_TASKS) <= set(envs.available())
+
+
+def test_gymnasium_names_route_to_the_host_bridge():
+    assert envs.canonical_name("bipedalwalker-v3") == "BipedalWalker-v3"
+    assert envs.canonical_name("BipedalWalkerHardcore-v3") == "BipedalWalkerHardcore-v3"
+    assert envs.canonical_name("gym:Humanoid-v4") == "gym:Humanoid-v4"  # native MuJoCo, not the MJX task
+    assert envs.canonical_name("Humanoid-v4") == "humanoid"
+    assert envs.is_host_env("BipedalWalker-v3") and envs.is_host_env("gym:Hopper-v4")
+    assert not envs.is_host_env("hopper") and not envs.is_host_env("brax:hopper")
+    with pytest.raises(ValueError, match="unknown Gymnasium env 'Nope-v1'"):
+        envs.canonical_name("gym:Nope-v1")
+    assert "BipedalWalker-v3" in envs.available()
