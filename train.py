@@ -99,7 +99,9 @@ def main(argv=None) -> int:
     args = vars(build_parser().parse_args(argv))
     resume, overwrite, progress = args.pop("resume"), args.pop("overwrite"), not args.pop("no_progress")
     try:
-        from stac_brax import runner
+        from stac_brax import distributed, runner
+
+        distributed.maybe_initialize()  # multi-host: join jax.distributed before any device is used
 
         if resume is not None:
             explicit = vars(build_parser(explicit_only=True).parse_args(argv))

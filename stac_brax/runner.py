@@ -19,7 +19,7 @@ import numpy as np
 
 import envs
 from stac_brax import config as config_lib
-from stac_brax import run_io, sweep
+from stac_brax import distributed, run_io, sweep
 from stac_brax.config import Config, ConfigError
 from stac_brax.evaluation import make_evaluate
 from stac_brax.loop import LoopState, init_loop_state, make_chunk
@@ -111,6 +111,7 @@ class Compiled(NamedTuple):
     chunk: object  # LoopState -> (LoopState, metrics); donates its argument
     evaluate: object  # (TrainState, key, hparams) -> metrics
     seconds: float  # compile time of all three
+    devices: int = 1  # devices the run axis is split over (stac_brax.distributed)
 
 
 def _run_axes():
@@ -122,8 +123,12 @@ def _run_axes():
     return LoopState(env_state=0, buffer=0, train=0, hparams=0, key=0, env_steps=None)
 
 
-def compile_run(setup: Setup) -> Compiled:
-    """Traces and compiles init, chunk and evaluate for ``setup`` (shapes are static)."""
+def compile_run(setup: Setup, devices=None) -> Compiled:
+    """Traces and compiles init, chunk and evaluate for ``setup`` (shapes are static).
+
+    A batch of runs is split over ``devices`` (default: all of ``jax.devices()``)
+    along its run axis, as many as divide the run count (stac_brax.distributed).
+    """
     cfg, env, agent, eval_env = setup
     t0 = time.perf_counter()
     specs = sweep.runs(cfg)
@@ -141,6 +146,14 @@ def compile_run(setup: Setup) -> Compiled:
         init_fn = jax.vmap(init_one, out_axes=axes)
         chunk_fn = jax.vmap(chunk_one, in_axes=(axes,), out_axes=(axes, 0))
         evaluate_fn = jax.vmap(evaluate_one)
+        # A host (Gymnasium) env steps through a callback on the host: not split over devices.
+        mesh, used = distributed.run_mesh(len(specs), jax.devices()[:1] if envs.is_host_env(cfg.env) else devices)
+        state_shape = jax.eval_shape(init_fn, key, hparams)
+        distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, len(specs)), len(specs),
+                                        mesh.devices.flat if mesh is not None else jax.devices()[:1])
+        if mesh is not None:
+            init, chunk, evaluate, _ = distributed.compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh)
+            return Compiled(init, chunk, evaluate, time.perf_counter() - t0, used)
     init_fn = jax.jit(init_fn)
     init = init_fn.lower(key, hparams).compile()
     state_shape = jax.eval_shape(init_fn, key, hparams)
@@ -200,8 +213,9 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         saved = run_io.read_run_state(run_dir / run_io.RESUME_FILE)  # a corrupt file fails before compiling
     else:
         run_dir = Path(out or cfg.out or run_io.default_run_dir(cfg))
-        if write:
+        if write and distributed.is_lead():
             run_io.check_writable(run_dir, overwrite=overwrite)  # before anything slow
+    lead = distributed.is_lead()  # with several processes (hosts), only process 0 writes files
     setup = setup or prepare(cfg)
     cfg = dataclasses.replace(setup.cfg, **{name: getattr(cfg, name) for name in HOST_SIDE_FIELDS})
     specs = sweep.runs(cfg)
@@ -230,7 +244,7 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         # Rows written after the checkpoint are recomputed identically below.
         rows = [[r for r in run_io.read_metrics_csv(d / "metrics.csv") if r["env_steps"] <= counters["env_steps"]]
                 if (d / "metrics.csv").exists() else [] for d in run_dirs]
-    elif write:
+    elif write and lead:
         if overwrite and run_dir.exists():
             shutil.rmtree(run_dir)
         run_dir.mkdir(parents=True)
@@ -243,7 +257,7 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
 
     def per_run(metrics) -> list[dict]:
         """Device metrics (scalars, or (R,) arrays for a batch) -> one dict of floats per run."""
-        host = jax.device_get(metrics)
+        host = jax.device_get(distributed.host_view(metrics))
         if not batched:
             return [{k: float(v) for k, v in host.items()}]
         return [{k: float(v[i]) for k, v in host.items()} for i in range(len(specs))]
@@ -290,14 +304,16 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
                 run_rows.append({"env_steps": env_steps, **ev, **ch,
                                  "train_seconds": round(counters["train_seconds"], 3),
                                  "eval_seconds": round(counters["eval_seconds"], 3)})
-                if write:
+                if write and lead:
                     run_io.write_metrics_csv(d / "metrics.csv", run_rows)
             live = [r[-1]["eval_return"] for spec, r in zip(specs, rows) if r and spec.label not in diverged]
             if live:
                 bar.set_postfix(eval_return=f"{np.mean(live):.1f}")
         if write and (env_steps >= counters["next_checkpoint"] or env_steps >= cfg.total_steps):
             counters["next_checkpoint"] = (env_steps // checkpoint_every + 1) * checkpoint_every
-            run_io.save_run_state(run_dir / run_io.RESUME_FILE, loop_state, counters)
+            host_state = distributed.host_view(loop_state)  # every process joins the gather
+            if lead:
+                run_io.save_run_state(run_dir / run_io.RESUME_FILE, host_state, counters)
     bar.close()
 
     train_seconds, eval_seconds = counters["train_seconds"], counters["eval_seconds"]
@@ -310,19 +326,22 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         "checkpoint_every": checkpoint_every,
     }
     summaries = []
+    final_train = distributed.host_view(loop_state.train)
     for spec, run_rows in zip(specs, rows):
-        train_state = (jax.tree_util.tree_map(lambda x: x[spec.index], loop_state.train)
+        train_state = (jax.tree_util.tree_map(lambda x: x[spec.index], final_train)
                        if batched else loop_state.train)
         summary = {"env_steps": env_steps, **_return_summary(run_rows), **timing,
                    "env_steps_per_second": round(len(specs) * env_steps / max(train_seconds, 1e-9), 1),
                    "updates": int(train_state.num_updates)}
+        if compiled.devices > 1:
+            summary["devices"] = compiled.devices
         if batched:
             summary = {"label": spec.label, "seed": spec.seed, **dict(spec.settings), **summary,
                        "runs_in_batch": len(specs)}
             if spec.label in diverged:
                 summary["diverged"] = diverged[spec.label]
         summaries.append(summary)
-        if write:
+        if write and lead:
             d = run_dirs[spec.index]
             if spec.label not in diverged:
                 run_io.save_checkpoint(d / "checkpoint.msgpack", train_state)
@@ -334,7 +353,9 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         summary = {"runs": len(specs), "env_steps": env_steps, **timing,
                    "env_steps_per_second": summaries[0]["env_steps_per_second"],
                    "diverged": sorted(diverged), "per_run": summaries}
-        if write:
+        if compiled.devices > 1:
+            summary["devices"] = compiled.devices
+        if write and lead:
             run_io.write_json(run_dir / "summary.json", summary)
             from stac_brax import report
 
@@ -352,6 +373,7 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
             f"compile {timing['compile_seconds']:.0f}s, train {timing['train_seconds']:.0f}s "
             f"({summary['env_steps_per_second']:.0f} env-steps/s), eval {timing['eval_seconds']:.0f}s "
             f"({100 * timing['eval_fraction']:.1f}% of run time)"
+            + (f"; {compiled.devices} devices" if compiled.devices > 1 else "")
             + (f"; run directory {run_dir}" if write else "")
         )
     return RunResult(run_dir, result_rows, summary, loop_state)

@@ -1,0 +1,210 @@
+"""The run axis of a batch split over devices (stac_brax.distributed).
+
+The sharded training runs in a subprocess with two CPU host devices
+(``--xla_force_host_platform_device_count=2`` must be set before jax starts);
+the unit tests of the mesh and the memory check run here on one device.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stac_brax import distributed, runner, sweep
+from stac_brax.config import ConfigError
+from stac_brax.loop import LoopState
+
+REPO = Path(__file__).resolve().parent.parent
+
+# Sharded and unsharded batches are not bit-identical: each device runs a vmapped
+# batch of 1 run where the unsharded program runs 2, and XLA's CPU kernels round
+# differently with the batch size (as single vs batched runs do, README). Keys,
+# counters and buffer indices stay identical; floats start apart by rounding
+# (measured on 2 CPU host devices, jax 0.10.2: <= 3.1e-5 absolute over the
+# 400-step warm-up, in the MJX env states), and once the policy acts, training
+# amplifies it chaotically (an episode ending a step earlier changes what is
+# stored): first row (600 steps, ~100 updates) update metrics within 7.1e-4
+# relative, later rows' eval returns up to ~50% apart for one of the two seeds.
+WARMUP_ATOL = 1e-3
+FIRST_ROW_RTOL = 1e-2
+UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "td_target", "mu", "entropy")
+
+
+# -- in-process unit tests (one device) -------------------------------------------------
+
+@pytest.mark.parametrize("runs, devices, used", [
+    (4, 2, 2), (5, 2, 1), (3, 2, 1), (6, 4, 3), (12, 8, 6), (8, 8, 8), (2, 8, 2), (1, 4, 1), (7, 1, 1)])
+def test_the_run_axis_uses_the_most_devices_that_divide_it(runs, devices, used):
+    assert distributed.devices_for(runs, devices) == used
+
+
+def test_one_device_gives_no_mesh_and_no_note(capsys):
+    assert distributed.run_mesh(4, jax.devices()[:1]) == (None, 1)
+    assert capsys.readouterr().err == ""
+
+
+def test_loop_state_shardings_split_every_leaf_but_the_step_counter():
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), (distributed.AXIS,))
+    state = LoopState(env_state={"obs": jnp.zeros((2, 4, 3))}, buffer=jnp.zeros((2, 10)), train=(jnp.zeros(2),),
+                      hparams={"beta": jnp.zeros(2), "dropout": None}, key=jax.random.split(jax.random.key(0), 2),
+                      env_steps=jnp.zeros((), jnp.int32))
+    shardings = distributed.state_shardings(mesh, state)
+    assert shardings.env_steps.spec == jax.sharding.PartitionSpec()
+    specs = [s.spec for s in jax.tree_util.tree_leaves(shardings.replace(env_steps=None))]
+    assert specs == [jax.sharding.PartitionSpec("runs")] * 5
+    assert shardings.hparams["dropout"] is None
+
+
+def test_a_batch_too_big_for_each_device_is_refused_with_what_it_needs(monkeypatch):
+    monkeypatch.setattr(runner, "available_memory_bytes", lambda: 2**30)
+    with pytest.raises(ConfigError, match=r"8 runs over 1 device \(cpu\): each device holds 8 runs and needs "
+                                          r"2.00 GiB .* only 1.00 GiB is free per device"):
+        distributed.check_device_memory(2**28, 8, jax.devices()[:1])
+    distributed.check_device_memory(2**24, 8, jax.devices()[:1])  # 128 MiB of 1 GiB: fits
+
+
+def test_one_process_is_the_lead_and_sees_its_arrays_as_they_are(monkeypatch):
+    for name in (distributed.COORDINATOR_ENV, distributed.AUTO_ENV):
+        monkeypatch.delenv(name, raising=False)
+    assert distributed.maybe_initialize() is False
+    assert distributed.is_lead()
+    tree = {"a": jnp.arange(3)}
+    assert distributed.host_view(tree) is tree
+
+
+# -- two CPU host devices, in a subprocess -----------------------------------------------
+
+SCRIPT = textwrap.dedent("""
+    import dataclasses, json, sys
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from stac_brax import distributed, runner, sweep
+    from tests.conftest import TINY
+
+    assert len(jax.devices()) == 2, jax.devices()
+    cfg = dataclasses.replace(TINY, seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
+    setup = runner.prepare(cfg)
+    sharded = runner.compile_run(setup)
+    # The sharded batch, its resume file copied at 1000 steps, then resumed from the copy.
+    import shutil
+    from pathlib import Path
+    from stac_brax import run_io
+    save = run_io.save_run_state
+
+    def save_and_snapshot(path, loop_state, progress):
+        save(path, loop_state, progress)
+        if progress["env_steps"] == 1000:
+            shutil.copytree(Path(path).parent, sys.argv[1] + "-at1000")
+
+    run_io.save_run_state = save_and_snapshot
+    a = runner.train(cfg, out=sys.argv[1], setup=setup, compiled=sharded, progress=False)
+    run_io.save_run_state = save
+    resumed = runner.train(cfg, setup=setup, compiled=sharded, progress=False, resume=sys.argv[1] + "-at1000")
+    leaves = jax.tree_util.tree_leaves(a.loop_state.replace(env_steps=None))
+    plain = runner.compile_run(setup, devices=jax.devices()[:1])
+    b = runner.train(cfg, setup=setup, compiled=plain, progress=False, write=False)
+    # The loop state through the warm-up (random actions, no updates), sharded vs unsharded.
+    specs = sweep.runs(setup.cfg)
+    k_init, _ = jax.vmap(jax.random.split, out_axes=1)(sweep.run_keys(specs))
+    hp = sweep.stacked_hparams(setup.agent.hparams, specs)
+    sa, sb = sharded.init(k_init, hp), plain.init(k_init, hp)
+    for _ in range(2):  # 400 of the 500 warm-up transitions
+        (sa, _), (sb, _) = sharded.chunk(sa), plain.chunk(sb)
+    keys_equal = bool(np.array_equal(jax.random.key_data(sa.key), jax.random.key_data(sb.key)))
+    floats = [(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree_util.tree_leaves(sa), jax.tree_util.tree_leaves(sb))
+              if jnp.issubdtype(x.dtype, jnp.floating) and x.size]
+    warmup_diff = max(float(np.max(np.abs(x - y))) for x, y in floats)
+    ints_equal = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                     zip(jax.tree_util.tree_leaves(sa), jax.tree_util.tree_leaves(sb))
+                     if jnp.issubdtype(x.dtype, jnp.integer))
+    out = {
+        "warmup": [keys_equal, ints_equal, warmup_diff],
+        "devices": [sharded.devices, plain.devices],
+        "leaf_device_counts": sorted({len(x.sharding.device_set) for x in leaves}),
+        "leaf_specs": sorted({(x.sharding.spec[0],) + tuple(set(x.sharding.spec[1:])) for x in leaves}),
+        "leaves": len(leaves),
+        "env_steps_devices": len(a.loop_state.env_steps.sharding.device_set),
+        "env_steps_replicated": a.loop_state.env_steps.sharding.is_fully_replicated,
+        "rows": [a.rows, b.rows],
+        "resumed_rows": resumed.rows,
+        "summary_devices": a.summary.get("devices"),
+    }
+    # 3 runs on 2 devices: compile_run's mesh (the fallback is then the unsharded program above).
+    print("three-runs:", file=sys.stderr, flush=True)
+    out["three_devices"] = distributed.run_mesh(3)[1]
+    print(json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("distributed")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
+               JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp / "batch")], cwd=tmp, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr, tmp / "batch"
+
+
+def _without_timings(rows):
+    return [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]
+
+
+def test_a_two_run_batch_is_split_over_two_devices(two_devices):
+    out, _, batch_dir = two_devices
+    assert out["devices"] == [2, 1]
+    assert out["leaf_device_counts"] == [2]
+    assert all(spec[0] == "runs" and spec[1:] in ([], [None]) for spec in out["leaf_specs"]), out["leaf_specs"]
+    assert out["leaves"] > 10
+    assert out["env_steps_devices"] == 2 and out["env_steps_replicated"]
+    assert out["summary_devices"] == 2
+    summary = json.loads((batch_dir / "summary.json").read_text())
+    assert summary["devices"] == 2 and summary["runs"] == 2
+    assert (batch_dir / "resume.msgpack").is_file()
+    for label in ("seed0", "seed1"):
+        assert (batch_dir / label / "metrics.csv").is_file() and (batch_dir / label / "checkpoint.msgpack").is_file()
+
+
+def test_the_sharded_batch_trains_as_the_unsharded_one(two_devices):
+    out, _, _ = two_devices
+    keys_equal, ints_equal, warmup_diff = out["warmup"]
+    assert keys_equal and ints_equal  # same keys, counters and buffer indices
+    assert warmup_diff < WARMUP_ATOL, warmup_diff  # env physics: batch-size rounding only
+    sharded, plain = out["rows"]
+    assert len(sharded) == len(plain) == 2
+    for a_rows, b_rows in zip(sharded, plain):
+        a_rows, b_rows = _without_timings(a_rows), _without_timings(b_rows)
+        assert len(a_rows) == 3 and a_rows[-1]["env_steps"] == 1500 and a_rows[-1]["updates"] > 0
+        assert [list(r) for r in a_rows] == [list(r) for r in b_rows]
+        for a, b in zip(a_rows, b_rows):
+            assert (a["env_steps"], a["updates"]) == (b["env_steps"], b["updates"])
+            assert all(np.isfinite(list(a.values())))
+        # The first row's update metrics (about 100 updates in) still agree closely.
+        np.testing.assert_allclose([a_rows[0][k] for k in UPDATE_METRICS], [b_rows[0][k] for k in UPDATE_METRICS],
+                                   rtol=FIRST_ROW_RTOL)
+    assert sharded[0] != sharded[1]  # the two seeds really differ
+
+
+def test_a_sharded_batch_resumes_to_the_uninterrupted_result(two_devices):
+    out, _, _ = two_devices
+    for resumed, full in zip(out["resumed_rows"], out["rows"][0]):
+        assert _without_timings(resumed) == _without_timings(full)
+        assert [r["env_steps"] for r in resumed][-1] == 1500
+
+
+def test_a_run_count_the_devices_do_not_divide_falls_back_and_says_so(two_devices):
+    out, stderr, _ = two_devices
+    assert out["three_devices"] == 1
+    note = stderr.split("three-runs:")[1]
+    assert "3 runs over 2 devices: using 1 device (3 runs each)" in note
