@@ -59,6 +59,10 @@ def check_resumable(run_dir: Path) -> None:
         raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from ({RESUME_FILE} missing)")
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Writes ``data`` to ``path`` via a temporary file in the same directory and a rename."""
     path = Path(path)
@@ -68,6 +72,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes files private; run files are ordinary files
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
