@@ -132,19 +132,23 @@ def make_chunk(cfg, env, agent: Agent):
 
     def chunk(ls: LoopState):
         ls, stats = jax.lax.scan(scan_body, ls, None, length=cfg.steps_per_chunk)
-        sums = jax.tree_util.tree_map(jnp.sum, stats)
-        updates = jnp.maximum(sums["updates"], 1.0)
-        episodes = jnp.maximum(sums["episodes"], 1.0)
-        metrics = {name: sums[name] / updates for name in update_metrics}
-        metrics["updates"] = sums["updates"]
-        metrics["episodes"] = sums["episodes"]
-        metrics["train_return"] = sums["train_return"] / episodes
-        metrics["train_length"] = sums["train_length"] / episodes
-        # The divergence guard's view of the networks, checked once per chunk.
-        metrics["nonfinite_params"] = sum(
-            jnp.sum(~jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(ls.train)
-            if jnp.issubdtype(x.dtype, jnp.floating)
-        ).astype(jnp.float32)
-        return ls, metrics
+        return ls, chunk_averages(jax.tree_util.tree_map(jnp.sum, stats), update_metrics, ls.train)
 
     return chunk
+
+
+def chunk_averages(sums: dict, update_metrics: tuple, train) -> dict:
+    """A chunk's metrics from its sums: update metrics per update, episode stats per
+    finished episode, and ``nonfinite_params`` (the divergence guard's view of ``train``)."""
+    updates = jnp.maximum(sums["updates"], 1.0)
+    episodes = jnp.maximum(sums["episodes"], 1.0)
+    metrics = {name: sums[name] / updates for name in update_metrics}
+    metrics["updates"] = sums["updates"]
+    metrics["episodes"] = sums["episodes"]
+    metrics["train_return"] = sums["train_return"] / episodes
+    metrics["train_length"] = sums["train_length"] / episodes
+    metrics["nonfinite_params"] = sum(
+        jnp.sum(~jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(train)
+        if jnp.issubdtype(x.dtype, jnp.floating)
+    ).astype(jnp.float32)
+    return metrics

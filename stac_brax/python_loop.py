@@ -51,7 +51,7 @@ import envs
 from stac_brax import replay_buffer, run_io, runner
 from stac_brax.config import Config, ConfigError
 from stac_brax.evaluation import make_evaluate
-from stac_brax.loop import LoopState, init_loop_state
+from stac_brax.loop import LoopState, chunk_averages, init_loop_state
 from stac_brax.replay_buffer import Transition
 
 EPISODE_TOTALS = ("episodes", "train_return", "train_length")
@@ -128,18 +128,7 @@ def make_programs(cfg, env, agent) -> dict:
 
     def finish_chunk(sums, totals, train):
         # The same averages as loop.make_chunk's chunk.
-        updates = jnp.maximum(sums["updates"], 1.0)
-        episodes = jnp.maximum(totals["episodes"], 1.0)
-        metrics = {name: sums[name] / updates for name in update_metrics}
-        metrics["updates"] = sums["updates"]
-        metrics["episodes"] = totals["episodes"]
-        metrics["train_return"] = totals["train_return"] / episodes
-        metrics["train_length"] = totals["train_length"] / episodes
-        metrics["nonfinite_params"] = sum(
-            jnp.sum(~jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(train)
-            if jnp.issubdtype(x.dtype, jnp.floating)
-        ).astype(jnp.float32)
-        return metrics
+        return chunk_averages({**sums, **totals}, update_metrics, train)
 
     return dict(act_random=act_random, act_policy=act_policy, env_step=envs.batch_step(env), insert=insert,
                 update=update, on_episodes=on_episodes if agent.on_episodes is not None else None,
