@@ -56,8 +56,19 @@ TASKS = sorted(gym_v4.TASKS)
 # identical options, under RK4 and under Euler alike; its observation, reward and
 # termination functions match exactly (test_obs_reward_termination_functions_match_v4).
 KNOWN_DIVERGENCE = {"ant": "MJX contact dynamics of ant.xml differ from MuJoCo C from the first contacts"}
-TRAJECTORY_TASKS = [pytest.param(n, marks=pytest.mark.xfail(reason=KNOWN_DIVERGENCE[n], strict=False))
-                    if n in KNOWN_DIVERGENCE else n for n in TASKS]
+# Compiling a 15-step MJX rollout of ant or humanoid takes minutes on 2 cores:
+# those two run with `pytest -m slow` (the default run deselects them, pyproject.toml).
+SLOW_TRAJECTORIES = {"ant", "humanoid"}
+
+
+def _trajectory_param(name):
+    marks = [pytest.mark.slow] if name in SLOW_TRAJECTORIES else []
+    if name in KNOWN_DIVERGENCE:
+        marks.append(pytest.mark.xfail(reason=KNOWN_DIVERGENCE[name], strict=False))
+    return pytest.param(name, marks=marks)
+
+
+TRAJECTORY_TASKS = [_trajectory_param(n) for n in TASKS]
 
 
 def _gym_env(task):
