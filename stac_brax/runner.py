@@ -146,17 +146,16 @@ def compile_run(setup: Setup, devices=None) -> Compiled:
         init_fn = jax.vmap(init_one, out_axes=axes)
         chunk_fn = jax.vmap(chunk_one, in_axes=(axes,), out_axes=(axes, 0))
         evaluate_fn = jax.vmap(evaluate_one)
+    state_shape = jax.eval_shape(init_fn, key, hparams)
+    if len(specs) > 1:
         # A host (Gymnasium) env steps through a callback on the host: not split over devices.
         mesh, used = distributed.run_mesh(len(specs), jax.devices()[:1] if envs.is_host_env(cfg.env) else devices)
-        state_shape = jax.eval_shape(init_fn, key, hparams)
         distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, len(specs)), len(specs),
                                         mesh.devices.flat if mesh is not None else jax.devices()[:1])
         if mesh is not None:
             init, chunk, evaluate, _ = distributed.compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh)
             return Compiled(init, chunk, evaluate, time.perf_counter() - t0, used)
-    init_fn = jax.jit(init_fn)
-    init = init_fn.lower(key, hparams).compile()
-    state_shape = jax.eval_shape(init_fn, key, hparams)
+    init = jax.jit(init_fn).lower(key, hparams).compile()
     chunk = jax.jit(chunk_fn, donate_argnums=0).lower(state_shape).compile()
     evaluate = jax.jit(evaluate_fn).lower(state_shape.train, key, state_shape.hparams).compile()
     return Compiled(init, chunk, evaluate, time.perf_counter() - t0)
