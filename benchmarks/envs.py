@@ -6,8 +6,12 @@
 
 For each task and num_envs, after compilation, one ``lax.scan`` of ``--steps``
 vector steps under a fixed uniform [-1, 1] action sequence:
-  env       ``jax.vmap(env.step)`` of the env as ``envs.make`` returns it (the
-            task plus this project's EpisodeWrapper: time limit and auto-reset)
+  env       ``envs.batch_step(env)`` of the env as ``envs.make`` returns it (the
+            task plus this project's EpisodeWrapper: time limit and auto-reset,
+            the fresh reset states computed only on vector steps where an
+            episode ends), as the training loop steps it
+  vmap      (``--vmap``) ``jax.vmap(env.step)`` instead: a reset computed for
+            every env on every step and selected where done
   raw mjx   ``mjx.step`` x frame skip on the task's own model and options, no
             observation, reward or wrapper (``--no-raw`` skips it)
   ratio     env / raw mjx: the share of physics speed the full step keeps
@@ -58,7 +62,7 @@ def _timed(run, carry, actions, num_envs, repeats):
     return best
 
 
-def measure(name, num_envs, steps, options=None, raw=True, parity=True, repeats=3, seed=0):
+def measure(name, num_envs, steps, options=None, raw=True, parity=True, repeats=3, seed=0, vmap=False):
     """Returns a dict: env and raw env-steps/s, frame skip, parity errors (see module doc)."""
     from mujoco import mjx
 
@@ -69,15 +73,21 @@ def measure(name, num_envs, steps, options=None, raw=True, parity=True, repeats=
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, env.action_size)).astype(np.float32)
     actions = jnp.asarray(actions)
 
-    @jax.jit
-    def rollout(state, actions):
-        def body(state, action):
-            state = jax.vmap(env.step)(state, action)
-            return state, (state.info["next_obs"][0], state.reward[0], state.info["terminated"][0])
+    def rollout_with(step):
+        @jax.jit
+        def rollout(state, actions):
+            def body(state, action):
+                state = step(state, action)
+                return state, (state.info["next_obs"][0], state.reward[0], state.info["terminated"][0])
 
-        return jax.lax.scan(body, state, actions)
+            return jax.lax.scan(body, state, actions)
 
+        return rollout
+
+    rollout = rollout_with(envs.batch_step(env))
     out = {"env": _timed(rollout, state, actions, num_envs, repeats)}
+    if vmap:
+        out["vmap"] = _timed(rollout_with(jax.vmap(env.step)), state, actions, num_envs, repeats)
     n_frames = int(getattr(task, "frame_skip", getattr(task, "_n_frames", 1)))
     out["frame_skip"] = n_frames
     if raw:
@@ -184,6 +194,7 @@ def main():
     p.add_argument("--num_envs", type=int, nargs="*", default=[16, 128])
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--options", nargs="*", default=[None], help="JSON dicts of physics options, one run each")
+    p.add_argument("--vmap", action="store_true", help="also time jax.vmap(env.step) (a reset on every step)")
     p.add_argument("--no-raw", dest="raw", action="store_false")
     p.add_argument("--no-parity", dest="parity", action="store_false")
     p.add_argument("--c_effect", action="store_true", help="only the options' effect in MuJoCo C (no MJX)")
@@ -204,17 +215,19 @@ def main():
                 median, worst = option_effect_in_c(name, options, args.steps)
                 print(f"{name:26s} {json.dumps(options):72s} obs_err median {median:.1e} max {worst:.1e}", flush=True)
         return
-    print(f"{'env':26s} {'options':44s} {'n':>4s} {'env/s':>8s} {'raw/s':>8s} {'ratio':>5s} "
+    print(f"{'env':26s} {'options':44s} {'n':>4s} {'env/s':>8s} {'vmap/s':>8s} {'raw/s':>8s} {'ratio':>5s} "
           f"{'obs_err':>8s} {'rew_err':>8s} {'steps':>5s}  (env-steps/s)")
     for name in args.envs:
         for opt in args.options:
             options = json.loads(opt) if opt else {}
             for i, n in enumerate(args.num_envs):
-                r = measure(name, n, args.steps, options, raw=args.raw, parity=args.parity and i == 0)
+                r = measure(name, n, args.steps, options, raw=args.raw, parity=args.parity and i == 0,
+                            vmap=args.vmap)
                 raw = r.get("raw", float("nan"))
                 err = (f"{r['obs_err']:8.1e} {r['rew_err']:8.1e} {r['parity_steps']:5d}"
                        f"{'' if r['term_agree'] else ' TERM-DIFFERS'}") if "obs_err" in r else ""
-                print(f"{name:26s} {json.dumps(options):44s} {n:4d} {r['env']:8.0f} {raw:8.0f} "
+                print(f"{name:26s} {json.dumps(options):44s} {n:4d} {r['env']:8.0f} {r.get('vmap', float('nan')):8.0f} "
+                      f"{raw:8.0f} "
                       f"{r['env'] / raw:5.2f} {err}", flush=True)
     if args.healthy:
         for n in args.num_envs:

@@ -66,6 +66,38 @@ class EpisodeWrapper(Wrapper):
         return state.replace(info=info, done=zero)
 
     def step(self, state: State, action: jax.Array) -> State:
+        stepped, reset_rng = self._advance(state, action)
+        return self._start_where_done(stepped, self.env.reset(reset_rng))
+
+    def batch_reset(self, rng: jax.Array) -> State:
+        """:meth:`reset` for keys (B,): a State with leading axis B."""
+        return jax.vmap(self.reset)(rng)
+
+    def batch_step(self, state: State, action: jax.Array) -> State:
+        """:meth:`step` for a batch (leading axis B on state and action (B, action_size)).
+
+        Bit for bit ``jax.vmap(step)``, but the fresh initial states (one
+        ``reset``, i.e. an ``mjx.forward``, per env) are computed only on vector
+        steps where some env finished, behind a ``lax.cond``: most steps end no
+        episode, and a vmapped ``step`` would compute and discard B resets on
+        every one of them. (Under a further vmap, e.g. over seeds, the cond
+        becomes a select and both branches run, as before.)
+        """
+        stepped, reset_rng = jax.vmap(self._advance)(state, action)
+
+        def start_where_done(stepped):
+            return jax.vmap(self._start_where_done)(stepped, jax.vmap(self.env.reset)(reset_rng))
+
+        return jax.lax.cond(jnp.any(stepped.done > 0.5), start_where_done, lambda s: s, stepped)
+
+    def _advance(self, state: State, action: jax.Array):
+        """The inner step and the episode bookkeeping; ``(stepped, reset_rng)``.
+
+        ``stepped`` is the returned State except that where done, ``obs``,
+        ``pipeline_state`` and the inner env's info are still the finished
+        episode's: :meth:`_start_where_done` swaps in a reset drawn from
+        ``reset_rng``.
+        """
         rng, reset_rng = jax.random.split(state.info["reset_rng"])
         inner_info = {k: v for k, v in state.info.items() if k not in _OWN_KEYS}
         stepped = self.env.step(state.replace(info=inner_info), action)
@@ -75,20 +107,9 @@ class EpisodeWrapper(Wrapper):
         terminated = (stepped.done > 0.5).astype(jnp.float32)
         truncated = ((steps >= self.episode_length) & (terminated < 0.5)).astype(jnp.float32)
         done = jnp.maximum(terminated, truncated)
-        episode_return = state.info["episode_return"] + stepped.reward
-
-        fresh = self.env.reset(reset_rng)
         is_done = done > 0.5
-
-        def pick(new, old):
-            return jnp.where(is_done, new, old)
-
-        pipeline_state = jax.tree_util.tree_map(pick, fresh.pipeline_state, stepped.pipeline_state)
-        obs = jnp.where(is_done, fresh.obs, stepped.obs)
+        episode_return = state.info["episode_return"] + stepped.reward
         info = dict(stepped.info)
-        for key in fresh.info:
-            if key in info:
-                info[key] = jax.tree_util.tree_map(pick, fresh.info[key], info[key])
         info.update(
             reset_rng=rng,
             steps=jnp.where(is_done, 0, steps).astype(jnp.int32),
@@ -99,7 +120,25 @@ class EpisodeWrapper(Wrapper):
             last_return=jnp.where(is_done, episode_return, state.info["last_return"]),
             last_length=jnp.where(is_done, steps, state.info["last_length"]).astype(jnp.int32),
         )
-        return stepped.replace(pipeline_state=pipeline_state, obs=obs, done=done, info=info)
+        return stepped.replace(done=done, info=info), reset_rng
+
+    @staticmethod
+    def _start_where_done(stepped: State, fresh: State) -> State:
+        """Where ``stepped.done``: the fresh episode's obs, physics state and inner info."""
+        is_done = stepped.done > 0.5
+
+        def pick(new, old):
+            return jnp.where(is_done, new, old)
+
+        info = dict(stepped.info)
+        for key in fresh.info:
+            if key in info and key not in _OWN_KEYS:
+                info[key] = jax.tree_util.tree_map(pick, fresh.info[key], info[key])
+        return stepped.replace(
+            pipeline_state=jax.tree_util.tree_map(pick, fresh.pipeline_state, stepped.pipeline_state),
+            obs=jnp.where(is_done, fresh.obs, stepped.obs),
+            info=info,
+        )
 
 
 _OWN_KEYS = frozenset(

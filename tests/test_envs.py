@@ -71,6 +71,30 @@ def test_episode_return_and_length_reported_at_the_end():
     np.testing.assert_array_equal(np.asarray(state.info["episode_return"]), [0, 0])
 
 
+def test_batch_step_is_vmapped_step_with_resets_only_when_an_episode_ends():
+    env = EpisodeWrapper(CounterEnv(terminate_at=5), episode_length=4)
+    state = env.batch_reset(jax.random.split(jax.random.key(1), 3))
+    # Desynchronise the envs so that episodes end on different steps: env 1 is
+    # truncated first, env 2 terminates (t = 5 after a start at t = 2).
+    state = state.replace(obs=state.obs.at[:, 0].set(jnp.array([0.0, 0.0, 2.0])),
+                          info={**state.info, "steps": jnp.array([0, 2, 0], jnp.int32)})
+    action = jnp.ones((3, 1))
+
+    def rollout(step):
+        return jax.jit(lambda s: jax.lax.scan(lambda s, _: (step(s, action),) * 2, s, None, length=9)[1])(state)
+
+    batched, vmapped = rollout(env.batch_step), rollout(jax.vmap(env.step))
+    def raw(x):
+        return jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+
+    for got, want in zip(jax.tree_util.tree_leaves(batched), jax.tree_util.tree_leaves(vmapped)):
+        np.testing.assert_array_equal(np.asarray(raw(got)), np.asarray(raw(want)))
+    done = np.asarray(batched.done)
+    assert done.any(axis=1).sum() < len(done)  # some steps end no episode: the reset branch is skipped there
+    assert np.asarray(batched.info["terminated"]).sum() > 0 and np.asarray(batched.info["truncated"]).sum() > 0
+    assert not np.array_equal(done[:, 0], done[:, 1])  # envs finish on different steps
+
+
 def test_names_and_aliases():
     assert envs.canonical_name("Hopper-v4") == "hopper"
     assert envs.canonical_name("halfcheetah") == "halfcheetah"
