@@ -7,7 +7,8 @@ For each env and num_envs: the same pre-drawn random actions are stepped
 - ``bridge``: ``envs.gym_bridge`` ``batch_step`` in a jitted ``lax.scan``
   (compile excluded; one host callback per vector step),
 
-and ``ratio`` is the bridge's time per step over the plain loop's (target <= 2).
+and ``ratio`` is the bridge's time per step over the plain loop's (target <= 2);
+each figure is the best of ``--repeats`` timings (the machine is shared).
 ``noop us/call`` is an ordered ``io_callback`` of the same (packed) shapes that
 does nothing, in the same kind of scan: the fixed cost of a callback per vector
 step, which the bridge pays once per vector step on top of the Gymnasium steps.
@@ -37,59 +38,69 @@ from jax.experimental import io_callback  # noqa: E402
 from envs import gym_bridge  # noqa: E402
 
 
-def plain_loop(gym_id: str, episode_length: int, actions: np.ndarray) -> float:
-    """Seconds to step ``actions`` (T, B, A) through B plain Gymnasium envs."""
+def plain_loop(gym_id: str, episode_length: int, actions: np.ndarray, repeats: int = 1) -> float:
+    """Best of ``repeats`` seconds to step ``actions`` (T, B, A) through B plain Gymnasium envs."""
     steps, num_envs = actions.shape[:2]
     envs = [gym_bridge.GymBridge(gym_id, episode_length)._build() for _ in range(num_envs)]
-    for i, env in enumerate(envs):
-        env.reset(seed=i)
     space = envs[0].action_space
-    t0 = time.perf_counter()
-    for t in range(steps):
-        rescaled = gym_bridge.rescale_action(space, actions[t])
+    best = float("inf")
+    for _ in range(repeats):
         for i, env in enumerate(envs):
-            _, _, term, trunc, _ = env.step(rescaled[i])
-            if term or trunc:
-                env.reset(seed=t * num_envs + i)
-    return time.perf_counter() - t0
+            env.reset(seed=i)
+        t0 = time.perf_counter()
+        for t in range(steps):
+            rescaled = gym_bridge.rescale_action(space, actions[t])
+            for i, env in enumerate(envs):
+                _, _, term, trunc, _ = env.step(rescaled[i])
+                if term or trunc:
+                    env.reset(seed=t * num_envs + i)
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
-def bridge_scan(gym_id: str, episode_length: int, actions: np.ndarray) -> float:
-    """Seconds for ``batch_step`` over ``actions`` in one jitted scan (compiled beforehand)."""
+def bridge_scan(gym_id: str, episode_length: int, actions: np.ndarray, repeats: int = 1) -> float:
+    """Best of ``repeats`` seconds for ``batch_step`` over ``actions`` in one jitted scan (compiled
+    beforehand; each repeat starts from a fresh batch reset)."""
     env = gym_bridge.make(gym_id, episode_length=episode_length)
     num_envs = actions.shape[1]
     run = jax.jit(lambda state, actions: jax.lax.scan(lambda s, a: (env.batch_step(s, a), None), state, actions)[0])
     reset = jax.jit(env.batch_reset)
     keys = jax.random.split(jax.random.key(0), num_envs)
     actions = jnp.asarray(actions)
-    state = reset(keys)
-    compiled = run.lower(state, actions).compile()  # compile untimed
-    state.obs.block_until_ready()
-    t0 = time.perf_counter()
-    compiled(state, actions).obs.block_until_ready()
-    return time.perf_counter() - t0
+    compiled = run.lower(reset(keys), actions).compile()  # compile untimed
+    best = float("inf")
+    for _ in range(repeats):
+        state = reset(keys)  # the bridge refuses to step an old state again
+        state.obs.block_until_ready()
+        t0 = time.perf_counter()
+        compiled(state, actions).obs.block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
-def noop_callback_seconds(obs_size: int, num_envs: int, action_size: int, steps: int) -> float:
+def noop_callback_seconds(obs_size: int, num_envs: int, action_size: int, steps: int, repeats: int = 1) -> float:
     """Seconds for ``steps`` ordered no-op io_callbacks with the bridge's step shapes (one packed
     uint32 argument, one packed float32 result), chained through a scan carry."""
-    width_in, width_out = obs_size + action_size + 2, 2 * obs_size + 3
+    width_in, width_out = obs_size + action_size + 1, 2 * obs_size + 3
     result = jax.ShapeDtypeStruct((num_envs, width_out), jnp.float32)
     zeros = np.zeros(result.shape, np.float32)
 
     def body(carry, action):
         packed = jnp.concatenate([jax.lax.bitcast_convert_type(carry[:, :obs_size], jnp.uint32),
                                   jax.lax.bitcast_convert_type(action, jnp.uint32),
-                                  jnp.zeros((num_envs, 2), jnp.uint32)], axis=1)
+                                  jnp.zeros((num_envs, 1), jnp.uint32)], axis=1)
         assert packed.shape[1] == width_in
         return io_callback(lambda packed: zeros, result, packed, ordered=True), None
 
     run = jax.jit(lambda a: jax.lax.scan(body, jnp.zeros(result.shape), a)[0])
     actions = jnp.zeros((steps, num_envs, action_size), jnp.float32)
     compiled = run.lower(actions).compile()
-    t0 = time.perf_counter()
-    jax.block_until_ready(compiled(actions))
-    return time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(actions))
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def main(argv=None):
@@ -98,6 +109,7 @@ def main(argv=None):
     parser.add_argument("--num_envs", default="1,16", help="comma-separated batch sizes")
     parser.add_argument("--steps", type=int, default=4000, help="env-steps per measurement (split over num_envs)")
     parser.add_argument("--episode_length", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=3, help="best of this many timings of each")
     args = parser.parse_args(argv)
 
     print(f"jax {jax.__version__}, gymnasium {gym.__version__}, devices {jax.devices()}")
@@ -112,9 +124,10 @@ def main(argv=None):
             actions = np.random.default_rng(0).uniform(
                 -1, 1, (vector_steps, num_envs, probe.action_size)).astype(np.float32)
             n = vector_steps * num_envs
-            plain = plain_loop(gym_id, args.episode_length, actions)
-            bridge = bridge_scan(gym_id, args.episode_length, actions)
-            noop = noop_callback_seconds(probe.observation_size, num_envs, probe.action_size, vector_steps)
+            plain = plain_loop(gym_id, args.episode_length, actions, args.repeats)
+            bridge = bridge_scan(gym_id, args.episode_length, actions, args.repeats)
+            noop = noop_callback_seconds(probe.observation_size, num_envs, probe.action_size, vector_steps,
+                                         args.repeats)
             print(f"{gym_id:<18} {num_envs:>8} {n / plain:>14.0f} {n / bridge:>15.0f} {bridge / plain:>6.2f} "
                   f"{1e6 * plain / n:>14.1f} {1e6 * bridge / n:>15.1f} {1e6 * noop / vector_steps:>13.1f}")
 

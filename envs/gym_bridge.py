@@ -25,9 +25,13 @@ so its own TimeLimit (BipedalWalker: 1600, Hardcore: 2000, MuJoCo: 1000)
 coincides with ours instead of cutting episodes elsewhere; an env that
 truncates itself earlier is truncated there too.
 
-Seeding: every reset is ``env.reset(seed=s)`` with ``s`` drawn on the JAX side
-from the env's ``reset_rng`` key (:func:`reset_seeds`), so a run is a function
-of its seed, like an MJX run. Actions in [-1, 1] are clipped and rescaled to the
+Seeding: a batch reset draws one seed per env on the JAX side from its key
+(:func:`reset_seeds`); that env's k-th episode is then ``env.reset(seed=
+episode_seed(seed, k))``, derived on the host, so a run is a function of its
+seed, like an MJX run. (Drawing every step's reset seed on the JAX side, as the
+MJX wrapper does with its keys, cost ~60 us per vector step of threefry thunks
+here, a quarter of a native Humanoid-v4 step; ``reset_rng`` is therefore only
+split at batch resets.) Actions in [-1, 1] are clipped and rescaled to the
 action space's bounds (:func:`rescale_action`; an unbounded dimension gets the
 clipped action itself).
 
@@ -55,6 +59,7 @@ past ``total_steps``). ``GymBridge.supports_vmap`` says which mode a bridge is i
 from __future__ import annotations
 
 import difflib
+import math
 import threading
 import warnings
 
@@ -101,6 +106,13 @@ def reset_seeds(keys: jax.Array):
     return pairs[:, 0], seeds
 
 
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of an env's ``episode``-th reset (0: its first) after a batch reset gave it ``seed``."""
+    if episode == 0:
+        return int(seed)
+    return int(np.random.SeedSequence([int(seed), int(episode)]).generate_state(1)[0])
+
+
 def rescale_action(space: spaces.Box, action: np.ndarray) -> np.ndarray:
     """Maps actions in [-1, 1] (clipped) to ``space``'s bounds, in its dtype.
 
@@ -122,7 +134,9 @@ class _Rescaler:
         self.dtype = space.dtype
 
     def __call__(self, action) -> np.ndarray:
-        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        # minimum/maximum rather than np.clip: same result, without np.clip's
+        # Python-level dispatch (~10 us per call on these tiny arrays, paid per step).
+        a = np.minimum(np.maximum(np.asarray(action, np.float64), -1.0), 1.0)
         return (self.low + (a + 1.0) * self.half).astype(self.dtype)
 
 
@@ -141,8 +155,10 @@ class _Pool:
 
     def __init__(self, build, size: int):
         self.envs = [build() for _ in range(size)]
-        self.steps = np.zeros(size, np.int64)
-        self.obs = None  # (size, obs_dim) float32, the last observations handed to JAX
+        self.steps = [0] * size  # per env, steps into the current episode
+        self.seeds = [0] * size  # per env, the seed its batch reset drew (episode_seed's first argument)
+        self.episodes = [0] * size  # per env, episodes started since the batch reset
+        self.obs = b""  # bytes of the (size, obs_dim) float32 observations last handed to JAX
 
     def close(self):
         for env in self.envs:
@@ -242,14 +258,13 @@ class GymBridge:
         """Steps the B envs with actions (B, action_size) in [-1, 1]; resets those that end."""
         info = state.info
         batch = actions.shape[0]
-        rng, seeds = reset_seeds(info["reset_rng"])
         # One packed argument and one packed result: XLA's host-callback cost
         # grows with the number of arrays (about 120 us for one in, one out on a
         # busy 2-core CPU; 300-480 us for the five results unpacked). state.obs,
         # the previous call's output, orders this call after it even for
         # pure_callback, and lets the host check that the state is current.
-        packed = jnp.concatenate([_bits(state.obs), _bits(actions), seeds[:, None],
-                                  info["steps"].astype(jnp.uint32)[:, None]], axis=1)
+        packed = jnp.concatenate([_bits(state.obs), _bits(actions), info["steps"].astype(jnp.uint32)[:, None]],
+                                 axis=1)
         dim = self.observation_size
         out = self._call(self._host_step, jax.ShapeDtypeStruct((batch, 2 * dim + 3), jnp.float32), packed)
         obs, next_obs = out[:, :dim], out[:, dim:2 * dim]
@@ -259,7 +274,7 @@ class GymBridge:
         steps = info["steps"] + 1
         episode_return = info["episode_return"] + reward
         new_info = dict(
-            reset_rng=rng,
+            reset_rng=info["reset_rng"],
             steps=jnp.where(is_done, 0, steps).astype(jnp.int32),
             next_obs=next_obs,
             terminated=terminated,
@@ -292,27 +307,31 @@ class GymBridge:
             old = self._pools.pop(lead, None)
             if old is not None:
                 old.close()
-            pool = self._pools[lead] = _Pool(self._build, int(np.prod(lead)))
+            pool = self._pools[lead] = _Pool(self._build, math.prod(lead))
             out = np.empty((len(pool.envs), self.observation_size), np.float32)
-            for i, (env, seed) in enumerate(zip(pool.envs, seeds.reshape(-1))):
-                obs, _ = env.reset(seed=int(seed))
+            pool.seeds = [int(seed) for seed in seeds.reshape(-1)]
+            for i, (env, seed) in enumerate(zip(pool.envs, pool.seeds)):
+                obs, _ = env.reset(seed=episode_seed(seed, 0))
                 out[i] = self._obs(obs)
-            pool.obs = out.copy()
+            pool.obs = out.tobytes()
         return out.reshape(lead + (self.observation_size,))
 
     def _host_step(self, packed):
+        # The per-step cost of the bridge beyond Gymnasium's own step is this
+        # function's Python: plain lists and whole-array numpy ops only, no
+        # per-element numpy calls (each costs ~1 us, and B envs pay it per step).
         packed = np.asarray(packed)
         lead, dim, act = packed.shape[:-1], self.observation_size, self.action_size
-        n = int(np.prod(lead))
-        packed = packed.reshape(n, packed.shape[-1])
-        last_obs = packed[:, :dim].view(np.float32)
-        actions = self._rescale(packed[:, dim:dim + act].view(np.float32).reshape((n,) + self.action_space.shape))
-        seeds, steps = packed[:, dim + act].tolist(), packed[:, dim + act + 1].astype(np.int64)
+        packed = packed.reshape(-1, packed.shape[-1])
+        n = packed.shape[0]
+        actions = self._rescale(packed[:, dim:dim + act].view(np.float32)).reshape((n,) + self.action_space.shape)
+        steps = packed[:, dim + act].tolist()
         out = np.zeros((n, 2 * dim + 3), np.float32)  # obs, next_obs, reward, terminated, truncated
+        next_obs, obs = out[:, dim:2 * dim], out[:, :dim]
         with self._lock:
             pool = self._pool(lead)
             # Bitwise comparison: exact, cheap, and NaN-safe.
-            current = pool.steps.tobytes() == steps.tobytes() and pool.obs.tobytes() == last_obs.tobytes()
+            current = pool.steps == steps and pool.obs == packed[:, :dim].tobytes()
             if self.callback == "io" and not current:
                 raise RuntimeError(
                     f"gym bridge {self.gym_id}: the JAX env state is not the host envs' current state "
@@ -321,20 +340,21 @@ class GymBridge:
             limit = self.episode_length
             for i, env in enumerate(pool.envs):
                 o, r, term, trunc, _ = env.step(actions[i])
-                count = int(steps[i]) + 1
-                term = bool(term)
-                trunc = (bool(trunc) or count >= limit) and not term
-                row = out[i]
-                row[dim:2 * dim] = np.asarray(o, np.float32).reshape(dim)
-                row[2 * dim] = r
-                if term or trunc:
-                    row[2 * dim + 1], row[2 * dim + 2] = term, trunc
-                    o, _ = env.reset(seed=seeds[i])
+                count = steps[i] + 1
+                next_obs[i] = np.reshape(o, dim)
+                out[i, 2 * dim] = r
+                if term or trunc or count >= limit:
+                    if term:
+                        out[i, 2 * dim + 1] = 1.0
+                    else:
+                        out[i, 2 * dim + 2] = 1.0
+                    pool.episodes[i] += 1
+                    o, _ = env.reset(seed=episode_seed(pool.seeds[i], pool.episodes[i]))
                     count = 0
-                row[:dim] = np.asarray(o, np.float32).reshape(dim)
+                obs[i] = np.reshape(o, dim)
                 pool.steps[i] = count
-            pool.obs = out[:, :dim].copy()
+            pool.obs = obs.tobytes()
         return out.reshape(lead + (2 * dim + 3,))
 
 
-__all__ = ["CALLBACKS", "GymBridge", "is_gym_id", "make", "rescale_action", "reset_seeds"]
+__all__ = ["CALLBACKS", "GymBridge", "episode_seed", "is_gym_id", "make", "rescale_action", "reset_seeds"]

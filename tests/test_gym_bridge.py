@@ -61,23 +61,23 @@ def _bridge_rollout(env, key, actions):
 
 def _plain_rollout(gym_id, episode_length, key, actions):
     """The same episodes in a plain Python loop over Gymnasium envs (their own TimeLimit)."""
-    seeds_of = jax.jit(gym_bridge.reset_seeds)
     steps, num_envs = actions.shape[:2]
-    rng, seeds = seeds_of(jax.random.split(key, num_envs))
+    _, seeds = jax.jit(gym_bridge.reset_seeds)(jax.random.split(key, num_envs))
+    seeds, episodes = [int(s) for s in np.asarray(seeds)], [0] * num_envs
     envs = [gym.make(gym_id, max_episode_steps=episode_length) for _ in range(num_envs)]
-    obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, np.asarray(seeds))]
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
     out = {k: np.zeros((steps, num_envs) + shape, np.float32) for k, shape in
            [("obs", obs[0].shape), ("reward", ()), ("terminated", ()), ("truncated", ()), ("next_obs", obs[0].shape),
             ("new_obs", obs[0].shape)]}
     for t in range(steps):
-        rng, seeds = seeds_of(rng)
         for i, env in enumerate(envs):
             out["obs"][t, i] = obs[i]
             o, r, term, trunc, _ = env.step(gym_bridge.rescale_action(env.action_space, actions[t, i]))
             out["reward"][t, i], out["terminated"][t, i], out["next_obs"][t, i] = r, term, o
             out["truncated"][t, i] = trunc and not term
             if term or trunc:
-                o, _ = env.reset(seed=int(seeds[i]))
+                episodes[i] += 1
+                o, _ = env.reset(seed=gym_bridge.episode_seed(seeds[i], episodes[i]))
             obs[i] = out["new_obs"][t, i] = o
     return out
 
@@ -122,6 +122,14 @@ def test_termination_and_truncation_kept_apart():
     np.testing.assert_array_equal(got["new_obs"][live], got["next_obs"][live])
     # Both kinds occur, so seeds really differ per reset.
     assert set(np.unique(got["new_obs"][..., 1])) == {0.0, 1.0}
+
+
+def test_episode_seeds_differ_per_episode_and_env_and_repeat():
+    first = [gym_bridge.episode_seed(7, k) for k in range(50)]
+    assert first[0] == 7 and len(set(first)) == 50
+    assert first == [gym_bridge.episode_seed(7, k) for k in range(50)]
+    assert gym_bridge.episode_seed(8, 1) != gym_bridge.episode_seed(7, 1)
+    assert all(0 <= s < 2**32 for s in first)
 
 
 def test_actions_rescaled_to_box_bounds():
