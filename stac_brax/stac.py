@@ -114,6 +114,36 @@ def polyak_update(target_params, params, polyak):
     return jax.tree_util.tree_map(lambda t, p: polyak * t + (1.0 - polyak) * p, target_params, params)
 
 
+def optimizer_step(opt: optax.GradientTransformation, grads, opt_state, params):
+    """One optax step: ``(new params, new optimiser state)``."""
+    updates, opt_state = opt.update(grads, opt_state)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def finish_update(state, alpha_opt, hp, *, critic_params, critic_opt_state, actor_params, actor_opt_state,
+                  log_prob):
+    """The tail of every update (STAC's and the baselines'): one temperature step
+    on the policy step's ``log_prob`` (b,), Polyak averaging of the target
+    critic toward the updated ``critic_params``, and the step count.
+
+    Returns ``(new state, alpha_loss)``; ``state`` may be any TrainState-like
+    dataclass (extra fields, e.g. TOP's bandit, are kept).
+    """
+    alpha_loss, alpha_grad = jax.value_and_grad(temperature_loss)(state.log_alpha, log_prob, hp.target_entropy)
+    log_alpha, alpha_opt_state = optimizer_step(alpha_opt, alpha_grad, state.alpha_opt_state, state.log_alpha)
+    new_state = state.replace(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=polyak_update(state.target_critic_params, critic_params, hp.polyak),
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        alpha_opt_state=alpha_opt_state,
+        log_alpha=log_alpha,
+        num_updates=state.num_updates + 1,
+    )
+    return new_state, alpha_loss
+
+
 # -- the agent -----------------------------------------------------------------
 
 def initial_train_fields(key, policy, critic, actor_opt, critic_opt, alpha_opt, init_alpha: float,
@@ -205,8 +235,8 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         (critic_loss, (mu, sigma)), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
             state.critic_params
         )
-        critic_updates, critic_opt_state = critic_opt.update(critic_grads, state.critic_opt_state)
-        critic_params = optax.apply_updates(state.critic_params, critic_updates)
+        critic_params, critic_opt_state = optimizer_step(critic_opt, critic_grads, state.critic_opt_state,
+                                                         state.critic_params)
 
         # Policy improvement against the freshly updated critic (Algorithm 1 order).
         def actor_loss_fn(params):
@@ -218,25 +248,11 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         (actor_loss, log_prob_), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
             state.actor_params
         )
-        actor_updates, actor_opt_state = actor_opt.update(actor_grads, state.actor_opt_state)
-        actor_params = optax.apply_updates(state.actor_params, actor_updates)
-
-        alpha_loss, alpha_grad = jax.value_and_grad(temperature_loss)(
-            state.log_alpha, log_prob_, hp.target_entropy
-        )
-        alpha_updates, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
-        log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
-
-        new_state = TrainState(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=polyak_update(state.target_critic_params, critic_params, hp.polyak),
-            actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state,
-            alpha_opt_state=alpha_opt_state,
-            log_alpha=log_alpha,
-            num_updates=state.num_updates + 1,
-        )
+        actor_params, actor_opt_state = optimizer_step(actor_opt, actor_grads, state.actor_opt_state,
+                                                       state.actor_params)
+        new_state, alpha_loss = finish_update(state, alpha_opt, hp, critic_params=critic_params,
+                                              critic_opt_state=critic_opt_state, actor_params=actor_params,
+                                              actor_opt_state=actor_opt_state, log_prob=log_prob_)
         metrics = {
             "critic_loss": critic_loss,
             "actor_loss": actor_loss,

@@ -26,7 +26,7 @@ import optax
 
 from stac_brax.networks import TanhGaussianPolicy, tanh_gaussian_log_prob_pre_tanh, tanh_gaussian_sample
 from stac_brax.replay_buffer import Transition
-from stac_brax.stac import Agent, TrainState, initial_train_fields, polyak_update, temperature_loss
+from stac_brax.stac import Agent, TrainState, finish_update, initial_train_fields, optimizer_step
 
 # The update metrics of every baseline (the loop logs them, averaged over a chunk).
 # ``mu``: the mean critic value at the batch's (s, a) over critics and quantiles;
@@ -149,8 +149,8 @@ def build_agent(cfg, obs_size: int, action_size: int, *, critic, td_target: Call
             return critic_loss(pred, target), pred
 
         (loss_c, pred), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-        updates, critic_opt_state = critic_opt.update(grads, state.critic_opt_state)
-        critic_params = optax.apply_updates(state.critic_params, updates)
+        critic_params, critic_opt_state = optimizer_step(critic_opt, grads, state.critic_opt_state,
+                                                         state.critic_params)
 
         # Policy step against the freshly updated critics (same order as STAC).
         def actor_loss_fn(params):
@@ -160,23 +160,10 @@ def build_agent(cfg, obs_size: int, action_size: int, *, critic, td_target: Call
             return jnp.mean(alpha * logp - policy_value(state, q_pred)), logp
 
         (loss_a, logp), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
-        updates, actor_opt_state = actor_opt.update(grads, state.actor_opt_state)
-        actor_params = optax.apply_updates(state.actor_params, updates)
-
-        loss_alpha, alpha_grad = jax.value_and_grad(temperature_loss)(state.log_alpha, logp, hp.target_entropy)
-        updates, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
-        log_alpha = optax.apply_updates(state.log_alpha, updates)
-
-        new_state = state.replace(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=polyak_update(state.target_critic_params, critic_params, hp.polyak),
-            actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state,
-            alpha_opt_state=alpha_opt_state,
-            log_alpha=log_alpha,
-            num_updates=state.num_updates + 1,
-        )
+        actor_params, actor_opt_state = optimizer_step(actor_opt, grads, state.actor_opt_state, state.actor_params)
+        new_state, loss_alpha = finish_update(state, alpha_opt, hp, critic_params=critic_params,
+                                              critic_opt_state=critic_opt_state, actor_params=actor_params,
+                                              actor_opt_state=actor_opt_state, log_prob=logp)
         mean, spread = critic_value(pred)
         metrics = {
             "critic_loss": loss_c,
