@@ -53,12 +53,20 @@ from envs import PAPER_TASKS  # noqa: E402
 
 def _timed(run, carry, actions, num_envs, repeats):
     """Best of ``repeats`` env-steps/s of the compiled ``run(carry, actions)``."""
-    jax.block_until_ready(run(carry, actions))
-    best = 0.0
-    for _ in range(repeats):
-        t = time.perf_counter()
+    return _timed_alternating({"run": run}, carry, actions, num_envs, repeats)["run"]
+
+
+def _timed_alternating(runs, carry, actions, num_envs, repeats):
+    """Best of ``repeats`` env-steps/s of each ``runs[name](carry, actions)``, timed in turn
+    (A, B, A, B, ...) so that a change in the machine's load hits all of them alike."""
+    for run in runs.values():
         jax.block_until_ready(run(carry, actions))
-        best = max(best, num_envs * actions.shape[0] / (time.perf_counter() - t))
+    best = dict.fromkeys(runs, 0.0)
+    for _ in range(repeats):
+        for name, run in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(run(carry, actions))
+            best[name] = max(best[name], num_envs * actions.shape[0] / (time.perf_counter() - t))
     return best
 
 
@@ -85,9 +93,8 @@ def measure(name, num_envs, steps, options=None, raw=True, parity=True, repeats=
         return rollout
 
     rollout = rollout_with(envs.batch_step(env))
-    out = {"env": _timed(rollout, state, actions, num_envs, repeats)}
-    if vmap:
-        out["vmap"] = _timed(rollout_with(jax.vmap(env.step)), state, actions, num_envs, repeats)
+    runs = {"env": rollout, "vmap": rollout_with(jax.vmap(env.step))} if vmap else {"env": rollout}
+    out = _timed_alternating(runs, state, actions, num_envs, repeats)
     n_frames = int(getattr(task, "frame_skip", getattr(task, "_n_frames", 1)))
     out["frame_skip"] = n_frames
     if raw:
