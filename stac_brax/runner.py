@@ -82,15 +82,17 @@ def prepare(cfg: Config) -> Setup:
     config_lib.validate(cfg.resolved(action_size=1))
     # A batch of runs vmaps the env step: the Gymnasium bridge then needs its vmappable callback.
     options = {"callback": "pure"} if envs.is_host_env(cfg.env) and sweep.num_runs(cfg) > 1 else {}
-    try:
-        env = envs.make(cfg.env, episode_length=cfg.episode_length, **options)
-    except ValueError as err:  # e.g. a Gymnasium env with a discrete action space
-        raise ConfigError(str(err)) from None
-    cfg = cfg.resolved(action_size=env.action_size)
-    config_lib.validate(cfg)
-    check_memory(cfg, env, runs=len(sweep.runs(cfg)))
-    agent = make_agent(cfg, env.observation_size, env.action_size)
-    eval_env = env.for_evaluation() if hasattr(env, "for_evaluation") else env
+    # With several processes, the env's arrays go to this process's device (distributed.local_devices_first).
+    with distributed.local_devices_first():
+        try:
+            env = envs.make(cfg.env, episode_length=cfg.episode_length, **options)
+        except ValueError as err:  # e.g. a Gymnasium env with a discrete action space
+            raise ConfigError(str(err)) from None
+        cfg = cfg.resolved(action_size=env.action_size)
+        config_lib.validate(cfg)
+        check_memory(cfg, env, runs=len(sweep.runs(cfg)))
+        agent = make_agent(cfg, env.observation_size, env.action_size)
+        eval_env = env.for_evaluation() if hasattr(env, "for_evaluation") else env
     return Setup(cfg, env, agent, eval_env)
 
 
@@ -149,9 +151,9 @@ def compile_run(setup: Setup, devices=None) -> Compiled:
     state_shape = jax.eval_shape(init_fn, key, hparams)
     if len(specs) > 1:
         # A host (Gymnasium) env steps through a callback on the host: not split over devices.
-        mesh, used = distributed.run_mesh(len(specs), jax.devices()[:1] if envs.is_host_env(cfg.env) else devices)
+        mesh, used = distributed.run_mesh(len(specs), jax.local_devices()[:1] if envs.is_host_env(cfg.env) else devices)
         distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, len(specs)), len(specs),
-                                        mesh.devices.flat if mesh is not None else jax.devices()[:1])
+                                        mesh.devices.flat if mesh is not None else jax.local_devices()[:1])
         if mesh is not None:
             init, chunk, evaluate, _ = distributed.compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh)
             return Compiled(init, chunk, evaluate, time.perf_counter() - t0, used)
@@ -198,10 +200,12 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
     the others go on.
     """
     if cfg.loop == "python":
-        # The per-step reference loop compiles its own (per-call) programs.
+        # The per-step reference loop compiles its own (per-call) programs; it is not sharded
+        # (with several processes each trains the whole batch, and process 0 writes).
         from stac_brax import python_loop
 
-        return python_loop.train(cfg, out=out, progress=progress, setup=setup, write=write,
+        lead = distributed.is_lead()
+        return python_loop.train(cfg, out=out, progress=progress and lead, setup=setup, write=write and lead,
                                  overwrite=overwrite, resume=resume)
     if resume is not None:
         if envs.is_host_env(envs.canonical_name(cfg.env)):
@@ -212,9 +216,10 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
         saved = run_io.read_run_state(run_dir / run_io.RESUME_FILE)  # a corrupt file fails before compiling
     else:
         run_dir = Path(out or cfg.out or run_io.default_run_dir(cfg))
-        if write and distributed.is_lead():
-            run_io.check_writable(run_dir, overwrite=overwrite)  # before anything slow
+        if write:  # before anything slow; with several processes, process 0 checks and all agree
+            distributed.on_lead(lambda: run_io.check_writable(run_dir, overwrite=overwrite))
     lead = distributed.is_lead()  # with several processes (hosts), only process 0 writes files
+    progress = progress and lead
     setup = setup or prepare(cfg)
     cfg = dataclasses.replace(setup.cfg, **{name: getattr(cfg, name) for name in HOST_SIDE_FIELDS})
     specs = sweep.runs(cfg)
@@ -271,7 +276,8 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
             if not batched:
                 raise DivergenceError(message)
             diverged[spec.label] = message
-            print(f"run {spec.label} diverged: {message}; the other runs go on", flush=True)
+            if lead:
+                print(f"run {spec.label} diverged: {message}; the other runs go on", flush=True)
         if batched and len(diverged) == len(specs):
             raise DivergenceError(f"every run diverged; first: {next(iter(diverged.values()))}")
 

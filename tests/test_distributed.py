@@ -1,12 +1,17 @@
-"""The run axis of a batch split over devices (stac_brax.distributed).
+"""The run axis of a batch split over devices and processes (stac_brax.distributed).
 
 The sharded training runs in a subprocess with two CPU host devices
-(``--xla_force_host_platform_device_count=2`` must be set before jax starts);
-the unit tests of the mesh and the memory check run here on one device.
+(``--xla_force_host_platform_device_count=2`` must be set before jax starts),
+and, at the same time, as two train.py processes of one CPU device each,
+joined by jax.distributed on localhost (what one command per host does on
+several hosts); the unit tests of the mesh and the memory check run here on
+one device.
 """
 
+import dataclasses
 import json
 import os
+import socket
 import subprocess
 import sys
 import textwrap
@@ -17,9 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stac_brax import distributed, runner, sweep
-from stac_brax.config import ConfigError
+from stac_brax import distributed, run_io, runner, sweep
+from stac_brax.config import Config, ConfigError
 from stac_brax.loop import LoopState
+from tests.conftest import TINY
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -43,6 +49,12 @@ UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "td_target", "mu", 
     (4, 2, 2), (5, 2, 1), (3, 2, 1), (6, 4, 3), (12, 8, 6), (8, 8, 8), (2, 8, 2), (1, 4, 1), (7, 1, 1)])
 def test_the_run_axis_uses_the_most_devices_that_divide_it(runs, devices, used):
     assert distributed.devices_for(runs, devices) == used
+
+
+@pytest.mark.parametrize("runs, devices, processes, used", [
+    (2, 2, 2, 2), (4, 4, 2, 4), (2, 4, 2, 2), (6, 4, 2, 2), (3, 2, 2, 1), (3, 6, 3, 3), (5, 4, 2, 1)])
+def test_with_several_processes_every_process_holds_as_many_of_the_devices(runs, devices, processes, used):
+    assert distributed.devices_for(runs, devices, processes) == used
 
 
 def test_one_device_gives_no_mesh_and_no_note(capsys):
@@ -77,6 +89,10 @@ def test_one_process_is_the_lead_and_sees_its_arrays_as_they_are(monkeypatch):
     assert distributed.is_lead()
     tree = {"a": jnp.arange(3)}
     assert distributed.host_view(tree) is tree
+    distributed.barrier("one-process")  # no-op
+    distributed.on_lead(lambda: None)
+    with pytest.raises(ConfigError, match="refused"):
+        distributed.on_lead(lambda: (_ for _ in ()).throw(ConfigError("refused")))
 
 
 # -- two CPU host devices, in a subprocess -----------------------------------------------
@@ -137,6 +153,7 @@ SCRIPT = textwrap.dedent("""
         "rows": [a.rows, b.rows],
         "resumed_rows": resumed.rows,
         "summary_devices": a.summary.get("devices"),
+        "config": setup.cfg.to_dict(),
     }
     # 3 runs on 2 devices: compile_run's mesh (the fallback is then the unsharded program above).
     print("three-runs:", file=sys.stderr, flush=True)
@@ -145,16 +162,75 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+# The batch SCRIPT trains, as train.py flags (the fields that differ from Config's defaults).
+BATCH = dataclasses.replace(TINY, seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
+
+
+def _cli_flags(cfg: Config) -> list:
+    flags = []
+    for f in dataclasses.fields(Config):
+        value = getattr(cfg, f.name)
+        if value == f.default:
+            continue
+        if f.name == "hidden":
+            flags += ["--hidden", ",".join(map(str, value))]
+        elif isinstance(value, bool):
+            flags.append(f"--{f.name}" if value else f"--no-{f.name}")
+        else:
+            assert f.name != "sweep", "no sweep in BATCH"
+            flags += [f"--{f.name}", str(value)]
+    return flags
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _processes(tmp: Path, name: str, args: list, env: dict):
+    """Two train.py processes joined by jax.distributed on localhost, each with one CPU device
+    and its own working directory (``tmp/name/host0``, ``host1``), as on two hosts."""
+    port, procs = _free_port(), []
+    for i in range(2):
+        cwd = tmp / name / f"host{i}"
+        cwd.mkdir(parents=True, exist_ok=True)
+        penv = dict(env, JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i))
+        procs.append((cwd, subprocess.Popen([sys.executable, str(REPO / "train.py"), *args], cwd=cwd, env=penv,
+                                            stdout=open(cwd.parent / f"host{i}.out", "w"),
+                                            stderr=open(cwd.parent / f"host{i}.err", "w"))))
+    return procs
+
+
 @pytest.fixture(scope="module")
-def two_devices(tmp_path_factory):
+def launched(tmp_path_factory):
+    """SCRIPT on 2 host devices, and BATCH through train.py as two processes of one device each
+    (plus two processes refused an existing --out), all started together: on 2 cores the second
+    process's compile (its persistent-cache entries are never written: only process 0 writes
+    them) overlaps SCRIPT."""
     tmp = tmp_path_factory.mktemp("distributed")
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
-               JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
                PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp / "batch")], cwd=tmp, env=env,
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr, tmp / "batch"
+    for name in (distributed.COORDINATOR_ENV, distributed.AUTO_ENV, "XLA_FLAGS"):
+        env.pop(name, None)
+    script = subprocess.Popen([sys.executable, "-c", SCRIPT, str(tmp / "batch")], cwd=tmp,
+                              env=dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    hosts = _processes(tmp, "hosts", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"], env)
+    (tmp / "refused" / "host0" / "batch").mkdir(parents=True)  # exists where process 0 writes: refused
+    refused = _processes(tmp, "refused", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"], env)
+    stdout, stderr = script.communicate(timeout=900)
+    codes = {name: [proc.wait(timeout=900) for _, proc in procs] for name, procs in
+             (("hosts", hosts), ("refused", refused))}
+    return {"script": (script.returncode, stdout, stderr), "codes": codes, "tmp": tmp}
+
+
+@pytest.fixture(scope="module")
+def two_devices(launched):
+    code, stdout, stderr = launched["script"]
+    assert code == 0, stderr[-4000:]
+    return json.loads(stdout.strip().splitlines()[-1]), stderr, launched["tmp"] / "batch"
 
 
 def _without_timings(rows):
@@ -208,3 +284,45 @@ def test_a_run_count_the_devices_do_not_divide_falls_back_and_says_so(two_device
     assert out["three_devices"] == 1
     note = stderr.split("three-runs:")[1]
     assert "3 runs over 2 devices: using 1 device (3 runs each)" in note
+
+
+# -- two processes (one CPU device each) joined by jax.distributed ------------------------
+
+def _log(tmp: Path, name: str, i: int) -> str:
+    return (tmp / name / f"host{i}.err").read_text()
+
+
+def test_two_processes_train_the_batch_and_only_process_0_writes(launched):
+    tmp = launched["tmp"]
+    assert launched["codes"]["hosts"] == [0, 0], [_log(tmp, "hosts", i)[-3000:] for i in range(2)]
+    batch = tmp / "hosts" / "host0" / "batch"
+    summary = json.loads((batch / "summary.json").read_text())
+    assert summary["devices"] == 2 and summary["runs"] == 2 and summary["env_steps"] == 1500
+    assert (batch / "resume.msgpack").is_file()
+    for label in ("seed0", "seed1"):
+        assert (batch / label / "checkpoint.msgpack").is_file() and (batch / label / "metrics.csv").is_file()
+    # Process 1 ran the same command in its own directory and wrote nothing there.
+    assert [p.name for p in (tmp / "hosts" / "host1").iterdir() if p.name != "MUJOCO_LOG.TXT"] == []
+
+
+def test_two_processes_give_the_rows_of_one_process_with_two_devices(launched, two_devices):
+    out, _, _ = two_devices
+    batch = launched["tmp"] / "hosts" / "host0" / "batch"
+    assert launched["codes"]["hosts"] == [0, 0]
+    config = json.loads((batch / "config.json").read_text())
+    assert config["out"] == "batch" and {**config, "out": None} == out["config"]  # the batch of SCRIPT
+    # Each device runs the same per-device program (a block of 1 run) in both layouts: the rows agree
+    # exactly, floats included (measured; unlike the unsharded program, see the top of this file).
+    for label, script_rows in zip(("seed0", "seed1"), out["rows"][0]):
+        rows = run_io.read_metrics_csv(batch / label / "metrics.csv")
+        assert _without_timings(rows) == _without_timings(script_rows)
+        assert [r["env_steps"] for r in rows] == [600, 1000, 1500]
+
+
+def test_a_refusal_by_process_0_stops_every_process_alike(launched):
+    tmp = launched["tmp"]
+    assert launched["codes"]["refused"] == [2, 2], [_log(tmp, "refused", i)[-3000:] for i in range(2)]
+    lead, other = _log(tmp, "refused", 0), _log(tmp, "refused", 1)
+    assert "train.py: error: output directory batch already exists" in lead
+    assert "train.py: error: output directory batch already exists" in other and "(checked by process 0)" in other
+    assert not (tmp / "refused" / "host1" / "batch").exists()
