@@ -20,6 +20,8 @@ vector steps under a fixed uniform [-1, 1] action sequence:
             the same qpos/qvel under the same actions: max over the steps up to
             the first termination of max|obs - obs_v4| / (1 + max|obs_v4|), and
             of |reward - reward_v4|. ``--no-parity`` skips it.
+env, vmap and raw mjx are timed in turn (best of 3 each), so that a change in
+load hits them alike.
 ``--options`` runs each task once per JSON dict of physics options (solver,
 iterations, ls_iterations, integrator) instead of the task's defaults.
 ``--c_effect`` instead measures, in MuJoCo C only (no MJX, seconds), what each
@@ -53,17 +55,18 @@ from envs import PAPER_TASKS  # noqa: E402
 
 def _timed(run, carry, actions, num_envs, repeats):
     """Best of ``repeats`` env-steps/s of the compiled ``run(carry, actions)``."""
-    return _timed_alternating({"run": run}, carry, actions, num_envs, repeats)["run"]
+    return _timed_alternating({"run": (run, carry)}, actions, num_envs, repeats)["run"]
 
 
-def _timed_alternating(runs, carry, actions, num_envs, repeats):
-    """Best of ``repeats`` env-steps/s of each ``runs[name](carry, actions)``, timed in turn
-    (A, B, A, B, ...) so that a change in the machine's load hits all of them alike."""
-    for run in runs.values():
+def _timed_alternating(runs, actions, num_envs, repeats):
+    """Best of ``repeats`` env-steps/s of each ``run(carry, actions)`` for ``runs[name] = (run,
+    carry)``, timed in turn (A, B, A, B, ...) so that a change in the machine's load hits all
+    of them alike and their ratios stay meaningful on a shared machine."""
+    for run, carry in runs.values():
         jax.block_until_ready(run(carry, actions))
     best = dict.fromkeys(runs, 0.0)
     for _ in range(repeats):
-        for name, run in runs.items():
+        for name, (run, carry) in runs.items():
             t = time.perf_counter()
             jax.block_until_ready(run(carry, actions))
             best[name] = max(best[name], num_envs * actions.shape[0] / (time.perf_counter() - t))
@@ -93,10 +96,10 @@ def measure(name, num_envs, steps, options=None, raw=True, parity=True, repeats=
         return rollout
 
     rollout = rollout_with(envs.batch_step(env))
-    runs = {"env": rollout, "vmap": rollout_with(jax.vmap(env.step))} if vmap else {"env": rollout}
-    out = _timed_alternating(runs, state, actions, num_envs, repeats)
+    runs = {"env": (rollout, state)}
+    if vmap:
+        runs["vmap"] = (rollout_with(jax.vmap(env.step)), state)
     n_frames = int(getattr(task, "frame_skip", getattr(task, "_n_frames", 1)))
-    out["frame_skip"] = n_frames
     if raw:
         scale = getattr(task, "_ctrl_half", 1.0)
 
@@ -111,7 +114,9 @@ def measure(name, num_envs, steps, options=None, raw=True, parity=True, repeats=
 
             return jax.lax.scan(body, data, actions)[0]
 
-        out["raw"] = _timed(raw_rollout, state.pipeline_state, actions, num_envs, repeats)
+        runs["raw"] = (raw_rollout, state.pipeline_state)
+    out = _timed_alternating(runs, actions, num_envs, repeats)  # env, vmap and raw in turn
+    out["frame_skip"] = n_frames
     if parity and isinstance(task, envs.gym_v4.GymV4Env):
         _, (obs, rew, term) = rollout(state, actions)
         out.update(parity_vs_gymnasium(name, task, state, np.asarray(actions[:, 0]), obs, rew, term))
