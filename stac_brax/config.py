@@ -85,6 +85,8 @@ class Config:
     """Hyperparameter grid, NAME=V1,V2,... per flag, repeatable (e.g. --sweep beta=0,0.5 --sweep dropout=0,0.01); the values are traced, so the whole grid (times --seeds) is one compiled program."""
     loop: str = "fused"
     """fused: act, env step, insert and updates compiled into one scan; python: one jitted call each per vector step (a per-step Python-loop reference for wall-clock comparisons)."""
+    shard_envs: bool = False
+    """One run only: split its env batch (num_envs) over the devices (e.g. 2 CPU host devices with XLA_FLAGS=--xla_force_host_platform_device_count=2, or GPUs); replay buffer and networks stay whole on every device, which all run the same updates. Off by default: faster only when env steps dominate (docs/distributed.md)."""
     beta: Optional[float] = None
     """STAC only: pessimism on the critic's sigma in TD target and policy loss (preset: Table 5)."""
     dropout: Optional[float] = None
@@ -218,6 +220,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"--seeds must be a positive integer, got {cfg.seeds!r}")
     if cfg.loop not in LOOPS:
         raise ConfigError(f"unknown loop '{cfg.loop}'; accepted: {', '.join(LOOPS)}")
+    if cfg.shard_envs and (cfg.seeds > 1 or cfg.sweep):
+        raise ConfigError("--shard_envs splits one run's env batch over devices; a batch of runs (--seeds, --sweep) "
+                          "is split over devices by runs already: drop --shard_envs")
+    if cfg.shard_envs and cfg.loop != "fused":
+        raise ConfigError(f"--shard_envs needs --loop fused (the --loop {cfg.loop} reference is not sharded)")
     if not cfg.beta >= 0 or not math.isfinite(cfg.beta):
         raise ConfigError(f"--beta must be a finite number >= 0, got {cfg.beta}")
     if not 0.0 <= cfg.dropout < 1.0:

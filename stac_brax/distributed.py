@@ -30,6 +30,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from stac_brax.config import ConfigError
 
 AXIS = "runs"
+ENV_AXIS = "envs"  # --shard_envs: one run's env batch
 
 # Environment variables that, when set, make maybe_initialize() start jax.distributed.
 COORDINATOR_ENV = "JAX_COORDINATOR_ADDRESS"
@@ -89,6 +90,25 @@ def run_mesh(num_runs: int, devices: Optional[Sequence] = None, note=True):
     if d == 1:
         return None, 1
     return Mesh(np.asarray(_mesh_devices(devices, d)), (AXIS,)), d
+
+
+def env_mesh(num_envs: int, devices: Optional[Sequence] = None, note=True):
+    """``(mesh, devices_used)``: a 1-D mesh named ("envs",) for one run's env batch (``--shard_envs``).
+
+    As :func:`run_mesh`, with the env batch in place of the runs: the most
+    devices that divide ``num_envs``; ``mesh`` None when that is 1.
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    processes = len({device.process_index for device in devices})
+    d = devices_for(num_envs, len(devices), processes)
+    if note and d < len(devices):
+        print(f"note: --shard_envs: {num_envs} envs over {len(devices)} devices: using {d} "
+              f"device{'s' if d > 1 else ''} ({num_envs // d} envs each), since the envs split into equal "
+              f"blocks; a --num_envs divisible by {len(devices) if processes == 1 else processes} uses "
+              f"{'them all' if processes == 1 else 'every process'}", file=sys.stderr, flush=True)
+    if d == 1:
+        return None, 1
+    return Mesh(np.asarray(_mesh_devices(devices, d)), (ENV_AXIS,)), d
 
 
 def run_sharding(mesh: Mesh) -> NamedSharding:
@@ -176,6 +196,41 @@ def compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh: Mesh):
     return Placed(init, init_in), Placed(chunk, (state_sh,)), Placed(evaluate, eval_in), state_shape
 
 
+def env_state_shardings(mesh: Mesh, state, num_envs: int):
+    """Shardings for one run's LoopState (or its shape) under ``--shard_envs``.
+
+    Env-state leaves (leading axis ``num_envs``) split over the mesh's "envs"
+    axis; the replay buffer, networks, optimiser states, hyperparameters, key
+    and step counter replicated: each device steps its envs and acts for them,
+    their transitions are all-gathered into every device's whole buffer, and
+    every device runs the same updates.
+    """
+    whole, split = replicated(mesh), NamedSharding(mesh, P(ENV_AXIS))
+    env = jax.tree_util.tree_map(lambda x: split if x.ndim and x.shape[0] == num_envs else whole, state.env_state)
+    return jax.tree_util.tree_map(lambda _: whole, state.replace(env_state=None)).replace(env_state=env)
+
+
+def compile_env_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh: Mesh, num_envs: int):
+    """jit + lower + compile one run's init, chunk and evaluate with its env batch over ``mesh``.
+
+    Returns ``(init, chunk, evaluate)`` (see :class:`Placed`). Evaluation
+    runs whole on every device (its envs are made inside the program).
+    """
+    whole = replicated(mesh)
+    state_shape = jax.eval_shape(init_fn, key, hparams)
+    state_sh = env_state_shardings(mesh, state_shape, num_envs)
+    hp = jax.tree_util.tree_map(lambda _: whole, hparams)
+    init_in = (whole, hp)
+    init = jax.jit(init_fn, in_shardings=init_in, out_shardings=state_sh).lower(key, hparams).compile()
+    chunk = jax.jit(chunk_fn, in_shardings=(state_sh,), out_shardings=(state_sh, whole),
+                    donate_argnums=0).lower(state_shape).compile()
+    eval_in = (state_sh.train, whole, state_sh.hparams)
+    evaluate = jax.jit(evaluate_fn, in_shardings=eval_in, out_shardings=whole).lower(
+        state_shape.train, key, state_shape.hparams).compile()
+    barrier("compiled")
+    return Placed(init, init_in), Placed(chunk, (state_sh,)), Placed(evaluate, eval_in)
+
+
 # -- memory -----------------------------------------------------------------------------
 
 def device_memory_bytes(device, sharing: int = 1) -> int:
@@ -196,14 +251,17 @@ def device_memory_bytes(device, sharing: int = 1) -> int:
     return runner.available_memory_bytes() // max(1, sharing)
 
 
-def check_device_memory(bytes_per_run: int, num_runs: int, devices: Sequence, fraction: float = 0.8) -> None:
+def check_device_memory(bytes_per_run: int, num_runs: int, devices: Sequence, fraction: float = 0.8,
+                        replicated: bool = False) -> None:
     """Refuses a batch whose share of runs would not fit in each device's memory.
 
     Each of the ``len(devices)`` devices holds ``num_runs / len(devices)`` runs
-    of ``bytes_per_run`` bytes (loop state plus evaluation batch).
+    of ``bytes_per_run`` bytes (loop state plus evaluation batch); with
+    ``replicated`` (``--shard_envs``), all ``num_runs`` (counted whole: their
+    buffers and networks are, and the env states are a small part).
     """
     devices = list(devices)
-    runs_each = num_runs // len(devices)
+    runs_each = num_runs if replicated else num_runs // len(devices)
     need = runs_each * bytes_per_run
     local = [d for d in devices if d.process_index == jax.process_index()]
     if not local:

@@ -82,6 +82,9 @@ def prepare(cfg: Config) -> Setup:
     config_lib.validate(cfg.resolved(action_size=1))
     # A batch of runs vmaps the env step: the Gymnasium bridge then needs its vmappable callback.
     options = {"callback": "pure"} if envs.is_host_env(cfg.env) and sweep.num_runs(cfg) > 1 else {}
+    if cfg.shard_envs and envs.is_host_env(cfg.env):
+        raise ConfigError(f"--shard_envs: {cfg.env} steps on the host through Gymnasium, not on devices; "
+                          "drop --shard_envs")
     # With several processes, the env's arrays go to this process's device (distributed.local_devices_first).
     with distributed.local_devices_first():
         try:
@@ -142,6 +145,16 @@ def compile_run(setup: Setup, devices=None) -> Compiled:
     if len(specs) == 1:
         key, hparams = jax.random.key(0), agent.hparams
         init_fn, chunk_fn, evaluate_fn = init_one, chunk_one, evaluate_one
+        if cfg.shard_envs:
+            state_shape = jax.eval_shape(init_fn, key, hparams)
+            mesh, used = distributed.env_mesh(cfg.num_envs, devices)
+            if mesh is not None:
+                # Every device holds the buffer and networks, and its share of the envs.
+                distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, 1), 1,
+                                                mesh.devices.flat, replicated=True)
+                init, chunk, evaluate = distributed.compile_env_sharded(
+                    init_fn, chunk_fn, evaluate_fn, key, hparams, mesh, cfg.num_envs)
+                return Compiled(init, chunk, evaluate, time.perf_counter() - t0, used)
     else:
         key, hparams = sweep.run_keys(specs), sweep.stacked_hparams(agent.hparams, specs)
         axes = _run_axes()
@@ -333,8 +346,7 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
     summaries = []
     final_train = distributed.host_view(loop_state.train)
     for spec, run_rows in zip(specs, rows):
-        train_state = (jax.tree_util.tree_map(lambda x: x[spec.index], final_train)
-                       if batched else loop_state.train)
+        train_state = jax.tree_util.tree_map(lambda x: x[spec.index], final_train) if batched else final_train
         summary = {"env_steps": env_steps, **_return_summary(run_rows), **timing,
                    "env_steps_per_second": round(len(specs) * env_steps / max(train_seconds, 1e-9), 1),
                    "updates": int(train_state.num_updates)}

@@ -155,6 +155,29 @@ SCRIPT = textwrap.dedent("""
         "summary_devices": a.summary.get("devices"),
         "config": setup.cfg.to_dict(),
     }
+    # One run (seed 0, the batch's first) with its 4 envs split over the 2 devices (--shard_envs).
+    ecfg = dataclasses.replace(cfg, seeds=1, shard_envs=True)
+    esetup = runner.prepare(ecfg)
+    env_sharded = runner.compile_run(esetup)
+    e = runner.train(ecfg, setup=esetup, compiled=env_sharded, progress=False, write=False)
+    k_one, _ = jax.random.split(jax.random.key(0))
+    se = env_sharded.init(k_one, esetup.agent.hparams)
+    for _ in range(2):  # the warm-up again, against run 0 of the unsharded batch
+        se, _ = env_sharded.chunk(se)
+    data = lambda x: np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+    pairs = [(data(x), data(y)[0] if y.ndim == x.ndim + 1 else data(y)) for x, y in
+             zip(jax.tree_util.tree_leaves(se), jax.tree_util.tree_leaves(sb))]
+    out["env_sharded"] = {
+        "devices": env_sharded.devices,
+        "env_specs": sorted({(x.sharding.spec[0], all(a is None for a in x.sharding.spec[1:]))
+                             for x in jax.tree_util.tree_leaves(e.loop_state.env_state)}),
+        "rest_replicated": all(x.sharding.is_fully_replicated for x in
+                               jax.tree_util.tree_leaves(e.loop_state.replace(env_state=None))),
+        "rows": e.rows,
+        "warmup": [bool(np.array_equal(jax.random.key_data(se.key), jax.random.key_data(sb.key)[0])),
+                   all(np.array_equal(x, y) for x, y in pairs if np.issubdtype(x.dtype, np.integer)),
+                   max(float(np.max(np.abs(x - y))) for x, y in pairs if np.issubdtype(x.dtype, np.floating) and x.size)],
+    }
     # 3 runs on 2 devices: compile_run's mesh (the fallback is then the unsharded program above).
     print("three-runs:", file=sys.stderr, flush=True)
     out["three_devices"] = distributed.run_mesh(3)[1]
@@ -277,6 +300,42 @@ def test_a_sharded_batch_resumes_to_the_uninterrupted_result(two_devices):
     for resumed, full in zip(out["resumed_rows"], out["rows"][0]):
         assert _without_timings(resumed) == _without_timings(full)
         assert [r["env_steps"] for r in resumed][-1] == 1500
+
+
+def test_shard_envs_splits_one_runs_env_batch_and_keeps_the_rest_whole(two_devices):
+    out, _, _ = two_devices
+    sharded = out["env_sharded"]
+    assert sharded["devices"] == 2
+    assert sharded["env_specs"] == [["envs", True]]  # every env-state leaf split along its env axis only
+    assert sharded["rest_replicated"]  # buffer, networks, optimisers, key, counter: whole on each device
+
+
+def test_shard_envs_trains_as_the_unsharded_run(two_devices):
+    out, _, _ = two_devices
+    keys_equal, ints_equal, warmup_diff = out["env_sharded"]["warmup"]
+    assert keys_equal and ints_equal  # same keys, counters, buffer indices as run 0 of the unsharded batch
+    assert warmup_diff < WARMUP_ATOL, warmup_diff  # env physics in blocks of 2 envs: rounding only
+    rows, plain = _without_timings(out["env_sharded"]["rows"]), _without_timings(out["rows"][1][0])
+    assert [(r["env_steps"], r["updates"]) for r in rows] == [(r["env_steps"], r["updates"]) for r in plain]
+    assert all(np.isfinite(list(r.values())).all() for r in rows)
+    np.testing.assert_allclose([rows[0][k] for k in UPDATE_METRICS], [plain[0][k] for k in UPDATE_METRICS],
+                               rtol=FIRST_ROW_RTOL)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"seeds": 2}, "--shard_envs splits one run's env batch over devices; a batch of runs"),
+    ({"sweep": ("beta=0,0.5",)}, "--shard_envs splits one run's env batch"),
+    ({"loop": "python"}, "--shard_envs needs --loop fused"),
+])
+def test_shard_envs_is_refused_where_it_does_not_apply(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        runner.prepare(dataclasses.replace(TINY, shard_envs=True, **changes))
+
+
+def test_an_env_batch_the_devices_do_not_divide_uses_fewer_devices_and_says_so(capsys):
+    devices = jax.devices()[:1] * 2  # two entries: the divisor rule only looks at the count
+    assert distributed.env_mesh(3, devices) == (None, 1)
+    assert "--shard_envs: 3 envs over 2 devices: using 1 device (3 envs each)" in capsys.readouterr().err
 
 
 def test_a_run_count_the_devices_do_not_divide_falls_back_and_says_so(two_devices):
