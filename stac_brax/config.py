@@ -86,7 +86,7 @@ class Config:
     loop: str = "fused"
     """fused: act, env step, insert and updates compiled into one scan; python: one jitted call each per vector step (a per-step Python-loop reference for wall-clock comparisons)."""
     shard_envs: bool = False
-    """One run only: split its env batch (num_envs) over the devices (e.g. 2 CPU host devices with XLA_FLAGS=--xla_force_host_platform_device_count=2, or GPUs); replay buffer and networks stay whole on every device, which all run the same updates. Off by default: faster only when env steps dominate (docs/distributed.md)."""
+    """One run only: split its env batch (num_envs) over the devices (e.g. 2 CPU host devices with XLA_FLAGS=--xla_force_host_platform_device_count=2, or GPUs); replay buffer and networks stay whole on every device, which all run the same updates. Off by default: on 2 shared CPU cores it was not faster (docs/distributed.md)."""
     beta: Optional[float] = None
     """STAC only: pessimism on the critic's sigma in TD target and policy loss (preset: Table 5)."""
     dropout: Optional[float] = None
