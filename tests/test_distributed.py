@@ -57,6 +57,14 @@ def test_with_several_processes_every_process_holds_as_many_of_the_devices(runs,
     assert distributed.devices_for(runs, devices, processes) == used
 
 
+def test_a_mesh_over_several_processes_takes_as_many_devices_from_each():
+    from types import SimpleNamespace
+
+    devices = [SimpleNamespace(id=i, process_index=i // 2) for i in range(6)]  # 3 processes of 2 devices
+    assert [d.id for d in distributed._mesh_devices(devices, 3)] == [0, 2, 4]
+    assert [d.id for d in distributed._mesh_devices(devices, 6)] == [0, 1, 2, 3, 4, 5]
+
+
 def test_one_device_gives_no_mesh_and_no_note(capsys):
     assert distributed.run_mesh(4, jax.devices()[:1]) == (None, 1)
     assert capsys.readouterr().err == ""
