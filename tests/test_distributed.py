@@ -235,10 +235,10 @@ def _processes(tmp: Path, name: str, args: list, env: dict):
 
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
-    """SCRIPT on 2 host devices, and BATCH through train.py as two processes of one device each
-    (plus two processes refused an existing --out), all started together: on 2 cores the second
-    process's compile (its persistent-cache entries are never written: only process 0 writes
-    them) overlaps SCRIPT."""
+    """SCRIPT on 2 host devices (beside it, two processes refused an existing --out), then BATCH
+    through train.py as two processes of one device each. Process 1 compiles every program: on
+    CPU its persistent-cache keys differ from process 0's, the only process that writes entries
+    (docs/distributed.md)."""
     tmp = tmp_path_factory.mktemp("distributed")
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1",
@@ -248,10 +248,11 @@ def launched(tmp_path_factory):
     script = subprocess.Popen([sys.executable, "-c", SCRIPT, str(tmp / "batch")], cwd=tmp,
                               env=dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    hosts = _processes(tmp, "hosts", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"], env)
     (tmp / "refused" / "host0" / "batch").mkdir(parents=True)  # exists where process 0 writes: refused
     refused = _processes(tmp, "refused", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"], env)
     stdout, stderr = script.communicate(timeout=900)
+    # After SCRIPT: run side by side with it, on 2 cores, the training processes were slower, not faster.
+    hosts = _processes(tmp, "hosts", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"], env)
     codes = {name: [proc.wait(timeout=900) for _, proc in procs] for name, procs in
              (("hosts", hosts), ("refused", refused))}
     return {"script": (script.returncode, stdout, stderr), "codes": codes, "tmp": tmp}
