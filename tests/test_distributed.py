@@ -2,7 +2,7 @@
 
 The sharded training runs in a subprocess with two CPU host devices
 (``--xla_force_host_platform_device_count=2`` must be set before jax starts),
-and, at the same time, as two train.py processes of one CPU device each,
+and then as two train.py processes of one CPU device each,
 joined by jax.distributed on localhost (what one command per host does on
 several hosts); the unit tests of the mesh and the memory check run here on
 one device.
