@@ -251,11 +251,18 @@ def launched(tmp_path_factory):
     (tmp / "refused" / "host0" / "batch").mkdir(parents=True)  # exists where process 0 writes: refused
     refused = _processes(tmp, "refused", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"], env)
     stdout, stderr = script.communicate(timeout=900)
-    # After SCRIPT: run side by side with it, on 2 cores, the training processes were slower, not faster.
-    hosts = _processes(tmp, "hosts", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"], env)
-    codes = {name: [proc.wait(timeout=900) for _, proc in procs] for name, procs in
-             (("hosts", hosts), ("refused", refused))}
-    return {"script": (script.returncode, stdout, stderr), "codes": codes, "tmp": tmp}
+    codes = {"refused": [proc.wait(timeout=900) for _, proc in refused]}
+    return {"script": (script.returncode, stdout, stderr), "codes": codes, "tmp": tmp, "env": env}
+
+
+@pytest.fixture(scope="module")
+def hosts(launched):
+    """BATCH through train.py as two processes of one device each, after SCRIPT (side by side with
+    it, on 2 cores, they were slower, not faster); their exit codes. Only the ``slow`` tests use it:
+    process 1 compiles every program (60-100 s on 2 cores), which the 15-min suite cannot afford."""
+    procs = _processes(launched["tmp"], "hosts", [*_cli_flags(BATCH), "--out", "batch", "--no_progress"],
+                       launched["env"])
+    return [proc.wait(timeout=900) for _, proc in procs]
 
 
 @pytest.fixture(scope="module")
@@ -360,9 +367,10 @@ def _log(tmp: Path, name: str, i: int) -> str:
     return (tmp / name / f"host{i}.err").read_text()
 
 
-def test_two_processes_train_the_batch_and_only_process_0_writes(launched):
+@pytest.mark.slow
+def test_two_processes_train_the_batch_and_only_process_0_writes(launched, hosts):
     tmp = launched["tmp"]
-    assert launched["codes"]["hosts"] == [0, 0], [_log(tmp, "hosts", i)[-3000:] for i in range(2)]
+    assert hosts == [0, 0], [_log(tmp, "hosts", i)[-3000:] for i in range(2)]
     batch = tmp / "hosts" / "host0" / "batch"
     summary = json.loads((batch / "summary.json").read_text())
     assert summary["devices"] == 2 and summary["runs"] == 2 and summary["env_steps"] == 1500
@@ -373,10 +381,11 @@ def test_two_processes_train_the_batch_and_only_process_0_writes(launched):
     assert [p.name for p in (tmp / "hosts" / "host1").iterdir() if p.name != "MUJOCO_LOG.TXT"] == []
 
 
-def test_two_processes_give_the_rows_of_one_process_with_two_devices(launched, two_devices):
+@pytest.mark.slow
+def test_two_processes_give_the_rows_of_one_process_with_two_devices(launched, hosts, two_devices):
     out, _, _ = two_devices
     batch = launched["tmp"] / "hosts" / "host0" / "batch"
-    assert launched["codes"]["hosts"] == [0, 0]
+    assert hosts == [0, 0]
     config = json.loads((batch / "config.json").read_text())
     assert config["out"] == "batch" and {**config, "out": None} == out["config"]  # the batch of SCRIPT
     # Each device runs the same per-device program (a block of 1 run) in both layouts: the rows agree
