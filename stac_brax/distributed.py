@@ -182,18 +182,25 @@ def compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh: Mesh):
     Returns ``(init, chunk, evaluate, state_shape)``; each program accepts
     arguments placed anywhere (see :class:`Placed`) and returns sharded arrays.
     """
-    per_run, hp = run_sharding(mesh), jax.tree_util.tree_map(lambda _: run_sharding(mesh), hparams)
     state_shape = jax.eval_shape(init_fn, key, hparams)
-    state_sh = state_shardings(mesh, state_shape)
-    init_in = (per_run, hp)
+    placed = _compile_placed(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape,
+                             state_shardings(mesh, state_shape), run_sharding(mesh))
+    return (*placed, state_shape)
+
+
+def _compile_placed(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape, state_sh, arg_sh):
+    """The three programs with the loop state in ``state_sh`` and the key, every hparams leaf
+    and the chunk's and evaluation's metrics in ``arg_sh``; waits until every process compiled."""
+    hp = jax.tree_util.tree_map(lambda _: arg_sh, hparams)
+    init_in = (arg_sh, hp)
     init = jax.jit(init_fn, in_shardings=init_in, out_shardings=state_sh).lower(key, hparams).compile()
-    chunk = jax.jit(chunk_fn, in_shardings=(state_sh,), out_shardings=(state_sh, per_run),
+    chunk = jax.jit(chunk_fn, in_shardings=(state_sh,), out_shardings=(state_sh, arg_sh),
                     donate_argnums=0).lower(state_shape).compile()
-    eval_in = (state_sh.train, per_run, state_sh.hparams)
-    evaluate = jax.jit(evaluate_fn, in_shardings=eval_in, out_shardings=per_run).lower(
+    eval_in = (state_sh.train, arg_sh, state_sh.hparams)
+    evaluate = jax.jit(evaluate_fn, in_shardings=eval_in, out_shardings=arg_sh).lower(
         state_shape.train, key, state_shape.hparams).compile()
     barrier("compiled")  # several processes: all compiled before the first program spans them
-    return Placed(init, init_in), Placed(chunk, (state_sh,)), Placed(evaluate, eval_in), state_shape
+    return Placed(init, init_in), Placed(chunk, (state_sh,)), Placed(evaluate, eval_in)
 
 
 def env_state_shardings(mesh: Mesh, state, num_envs: int):
@@ -216,19 +223,9 @@ def compile_env_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh: Mesh
     Returns ``(init, chunk, evaluate)`` (see :class:`Placed`). Evaluation
     runs whole on every device (its envs are made inside the program).
     """
-    whole = replicated(mesh)
     state_shape = jax.eval_shape(init_fn, key, hparams)
-    state_sh = env_state_shardings(mesh, state_shape, num_envs)
-    hp = jax.tree_util.tree_map(lambda _: whole, hparams)
-    init_in = (whole, hp)
-    init = jax.jit(init_fn, in_shardings=init_in, out_shardings=state_sh).lower(key, hparams).compile()
-    chunk = jax.jit(chunk_fn, in_shardings=(state_sh,), out_shardings=(state_sh, whole),
-                    donate_argnums=0).lower(state_shape).compile()
-    eval_in = (state_sh.train, whole, state_sh.hparams)
-    evaluate = jax.jit(evaluate_fn, in_shardings=eval_in, out_shardings=whole).lower(
-        state_shape.train, key, state_shape.hparams).compile()
-    barrier("compiled")
-    return Placed(init, init_in), Placed(chunk, (state_sh,)), Placed(evaluate, eval_in)
+    return _compile_placed(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape,
+                           env_state_shardings(mesh, state_shape, num_envs), replicated(mesh))
 
 
 # -- memory -----------------------------------------------------------------------------
