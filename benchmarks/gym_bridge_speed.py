@@ -9,9 +9,11 @@ For each env and num_envs: the same pre-drawn random actions are stepped
 
 and ``ratio`` is the bridge's time per step over the plain loop's (target <= 2);
 each figure is the best of ``--repeats`` timings (the machine is shared).
-``noop us/call`` is an ordered ``io_callback`` of the same (packed) shapes that
-does nothing, in the same kind of scan: the fixed cost of a callback per vector
-step, which the bridge pays once per vector step on top of the Gymnasium steps.
+``noop us/call`` is a host call of the same (packed) shapes that does nothing,
+in the same kind of scan: the fixed cost of a callback per vector step, which
+the bridge pays once per vector step on top of the Gymnasium steps; measured
+for the bridge's own ``envs.host_call.ordered_host_call`` and, for comparison,
+for ``jax.experimental.io_callback(..., ordered=True)`` (``io_cb noop``).
 
     python benchmarks/gym_bridge_speed.py                      # Humanoid-v4, BipedalWalker-v3 at 1 and 16 envs
     python benchmarks/gym_bridge_speed.py --envs Hopper-v4 --num_envs 4 --steps 2000
@@ -33,9 +35,9 @@ import gymnasium as gym  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.experimental import io_callback  # noqa: E402
 
 from envs import gym_bridge  # noqa: E402
+from envs.host_call import ordered_host_call  # noqa: E402
 
 
 def plain_loop(gym_id: str, episode_length: int, actions: np.ndarray, repeats: int = 1) -> float:
@@ -78,9 +80,11 @@ def bridge_scan(gym_id: str, episode_length: int, actions: np.ndarray, repeats: 
     return best
 
 
-def noop_callback_seconds(obs_size: int, num_envs: int, action_size: int, steps: int, repeats: int = 1) -> float:
-    """Seconds for ``steps`` ordered no-op io_callbacks with the bridge's step shapes (one packed
-    uint32 argument, one packed float32 result), chained through a scan carry."""
+def noop_callback_seconds(obs_size: int, num_envs: int, action_size: int, steps: int, repeats: int = 1,
+                          fast: bool = True) -> float:
+    """Seconds for ``steps`` ordered no-op host calls with the bridge's step shapes (one packed
+    uint32 argument, one packed float32 result), chained through a scan carry; ``fast=False``:
+    through the public io_callback."""
     width_in, width_out = obs_size + action_size + 1, 2 * obs_size + 3
     result = jax.ShapeDtypeStruct((num_envs, width_out), jnp.float32)
     zeros = np.zeros(result.shape, np.float32)
@@ -90,7 +94,7 @@ def noop_callback_seconds(obs_size: int, num_envs: int, action_size: int, steps:
                                   jax.lax.bitcast_convert_type(action, jnp.uint32),
                                   jnp.zeros((num_envs, 1), jnp.uint32)], axis=1)
         assert packed.shape[1] == width_in
-        return io_callback(lambda packed: zeros, result, packed, ordered=True), None
+        return ordered_host_call(lambda packed: zeros, result, packed, fast=fast), None
 
     run = jax.jit(lambda a: jax.lax.scan(body, jnp.zeros(result.shape), a)[0])
     actions = jnp.zeros((steps, num_envs, action_size), jnp.float32)
@@ -114,7 +118,7 @@ def main(argv=None):
 
     print(f"jax {jax.__version__}, gymnasium {gym.__version__}, devices {jax.devices()}")
     header = (f"{'env':<18} {'num_envs':>8} {'plain steps/s':>14} {'bridge steps/s':>15} "
-              f"{'ratio':>6} {'plain us/step':>14} {'bridge us/step':>15} {'noop us/call':>13}")
+              f"{'ratio':>6} {'plain us/step':>14} {'bridge us/step':>15} {'noop us/call':>13} {'io_cb noop':>11}")
     print(header)
     print("-" * len(header))
     for gym_id in args.envs.split(","):
@@ -128,8 +132,11 @@ def main(argv=None):
             bridge = bridge_scan(gym_id, args.episode_length, actions, args.repeats)
             noop = noop_callback_seconds(probe.observation_size, num_envs, probe.action_size, vector_steps,
                                          args.repeats)
+            io_noop = noop_callback_seconds(probe.observation_size, num_envs, probe.action_size, vector_steps,
+                                            args.repeats, fast=False)
             print(f"{gym_id:<18} {num_envs:>8} {n / plain:>14.0f} {n / bridge:>15.0f} {bridge / plain:>6.2f} "
-                  f"{1e6 * plain / n:>14.1f} {1e6 * bridge / n:>15.1f} {1e6 * noop / vector_steps:>13.1f}")
+                  f"{1e6 * plain / n:>14.1f} {1e6 * bridge / n:>15.1f} {1e6 * noop / vector_steps:>13.1f} "
+                  f"{1e6 * io_noop / vector_steps:>11.1f}")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@
 ``make(gym_id)`` returns a :class:`GymBridge`: an env object with the batch API
 the loop and evaluation use (``envs.batch_reset`` / ``envs.batch_step`` pick up
 its ``batch_reset(keys)`` and ``batch_step(state, actions)``). Each call is one
-``jax.experimental.io_callback(..., ordered=True)`` that steps (or resets) a
+ordered host callback (:func:`envs.host_call.ordered_host_call`: the semantics
+of ``jax.experimental.io_callback(..., ordered=True)`` without its round trip of
+the arguments through jax Arrays, ~55 us a call) that steps (or resets) a
 pool of B Gymnasium env objects in a plain Python loop, so it runs inside
 ``jit``, ``lax.scan`` and ``lax.cond`` like any other op. Built for Box2D's
 ``BipedalWalker-v3`` / ``BipedalWalkerHardcore-v3`` and native MuJoCo
@@ -69,7 +71,8 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State
 from gymnasium import spaces
-from jax.experimental import io_callback
+
+from envs.host_call import ordered_host_call
 
 CALLBACKS = ("io", "pure")
 
@@ -236,7 +239,7 @@ class GymBridge:
 
     def _call(self, fn, result_shapes, *args):
         if self.callback == "io":
-            return io_callback(fn, result_shapes, *args, ordered=True)
+            return ordered_host_call(fn, result_shapes, *args)
         return jax.pure_callback(fn, result_shapes, *args, vmap_method="broadcast_all")
 
     def reset(self, key: jax.Array) -> State:
