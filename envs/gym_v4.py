@@ -49,6 +49,7 @@ from brax.io import mjcf
 from mujoco import mjx
 
 _SOLVERS = {"cg": mujoco.mjtSolver.mjSOL_CG, "newton": mujoco.mjtSolver.mjSOL_NEWTON}
+_CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 _INTEGRATORS = {
     "euler": mujoco.mjtIntegrator.mjINT_EULER,
     "rk4": mujoco.mjtIntegrator.mjINT_RK4,
@@ -61,9 +62,11 @@ def asset_path(xml_file: str) -> str:
     return str(importlib.resources.files("gymnasium") / "envs" / "mujoco" / "assets" / xml_file)
 
 
-def load_model(xml_file: str, solver=None, iterations=None, ls_iterations=None, integrator=None) -> mujoco.MjModel:
+def load_model(xml_file: str, solver=None, iterations=None, ls_iterations=None, integrator=None,
+               cone=None) -> mujoco.MjModel:
     """Loads a gymnasium asset and applies the physics options (``None`` keeps the XML's value;
-    the XML's PGS solver, which MJX lacks, becomes Newton)."""
+    the XML's PGS solver, which MJX lacks, becomes Newton). ``cone``: "pyramidal" (every v4
+    XML's) or "elliptic" (not v4; used by the ant parity test, docs/envs.md "Known divergence")."""
     model = mujoco.MjModel.from_xml_path(asset_path(xml_file))
     if solver is not None:
         model.opt.solver = _SOLVERS[solver.lower()]
@@ -75,6 +78,8 @@ def load_model(xml_file: str, solver=None, iterations=None, ls_iterations=None, 
         model.opt.ls_iterations = int(ls_iterations)
     if integrator is not None:
         model.opt.integrator = _INTEGRATORS[integrator.lower()]
+    if cone is not None:
+        model.opt.cone = _CONES[cone.lower()]
     return model
 
 
@@ -98,7 +103,7 @@ class GymV4Env(Env):
     needs_cfrc_ext: ClassVar[bool] = False
 
     def __init__(self, **options):
-        unknown = set(options) - {"solver", "iterations", "ls_iterations", "integrator"}
+        unknown = set(options) - {"solver", "iterations", "ls_iterations", "integrator", "cone"}
         if unknown:
             raise TypeError(f"{type(self).__name__}: unknown option(s) {sorted(unknown)}")
         self.physics_options = {**self.options, **options}
