@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stac_brax import fast_prng, replay_buffer
+from stac_brax import replay_buffer
 from stac_brax.config import Config
 from stac_brax.replay_buffer import Transition
 from stac_brax.stac import make_stac
@@ -52,7 +52,6 @@ def main():
 
     cfg = Config(batch_size=args.batch_size, hidden=tuple(int(w) for w in args.hidden.split(",")),
                  dropout=args.dropout, beta=0.5, target_entropy=-float(args.act), total_steps=10**6)
-    fast_prng.unroll_threefry_on_cpu()  # as training does (runner.prepare)
     agent = make_stac(cfg, args.obs, args.act)
     key = jax.random.key(0)
     n = 100_000

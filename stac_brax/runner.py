@@ -19,7 +19,7 @@ import numpy as np
 
 import envs
 from stac_brax import config as config_lib
-from stac_brax import distributed, fast_prng, run_io, sweep
+from stac_brax import distributed, run_io, sweep
 from stac_brax.config import Config, ConfigError
 from stac_brax.evaluation import make_evaluate
 from stac_brax.loop import LoopState, init_loop_state, make_chunk
@@ -74,13 +74,7 @@ def check_memory(cfg: Config, env, runs: int = 1) -> None:
 
 
 def prepare(cfg: Config) -> Setup:
-    """Validates ``cfg``, builds the env, fills presets, checks memory; compiles nothing.
-
-    Also switches this process's CPU lowering of threefry to JAX's unrolled one
-    (:func:`stac_brax.fast_prng.unroll_threefry_on_cpu`: same random bits, faster
-    dropout masks), so that every program compiled from the Setup uses it.
-    """
-    fast_prng.unroll_threefry_on_cpu()
+    """Validates ``cfg``, builds the env, fills presets, checks memory; compiles nothing."""
     try:
         cfg = dataclasses.replace(cfg, env=envs.canonical_name(cfg.env))
     except ValueError as err:
