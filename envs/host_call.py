@@ -22,7 +22,7 @@ Not vmappable (neither is an ordered io_callback).
 from __future__ import annotations
 
 import functools
-from typing import Callable, Sequence
+from typing import Callable
 
 import jax
 import numpy as np

@@ -63,6 +63,16 @@ def _mesh_devices(devices: Sequence, d: int) -> list:
     return [device for p in sorted(by_process) for device in by_process[p][:each]]
 
 
+def _block_mesh(size: int, devices: Optional[Sequence], axis: str):
+    """``(mesh or None, d, devices, processes)``: the most devices ``d`` that split ``size``
+    into equal blocks (:func:`devices_for`), as a 1-D mesh named ``axis``; None when ``d == 1``."""
+    devices = list(jax.devices() if devices is None else devices)
+    processes = len({device.process_index for device in devices})
+    d = devices_for(size, len(devices), processes)
+    mesh = None if d == 1 else Mesh(np.asarray(_mesh_devices(devices, d)), (axis,))
+    return mesh, d, devices, processes
+
+
 def run_mesh(num_runs: int, devices: Optional[Sequence] = None, note=True):
     """``(mesh, devices_used)``: a 1-D mesh named ("runs",) over the devices the run axis uses.
 
@@ -74,9 +84,7 @@ def run_mesh(num_runs: int, devices: Optional[Sequence] = None, note=True):
     program, on this process's first device. With ``note``, a batch that
     leaves devices idle says so on stderr.
     """
-    devices = list(jax.devices() if devices is None else devices)
-    processes = len({device.process_index for device in devices})
-    d = devices_for(num_runs, len(devices), processes)
+    mesh, d, devices, processes = _block_mesh(num_runs, devices, AXIS)
     if note and num_runs > 1 and d < len(devices):
         where = (f"{len(devices)} devices" if processes == 1 else
                  f"{len(devices)} devices of {processes} processes")
@@ -87,9 +95,7 @@ def run_mesh(num_runs: int, devices: Optional[Sequence] = None, note=True):
               f"({each}), since the runs split into equal blocks; "
               f"a run count divisible by {multiple} uses {'them all' if processes == 1 else 'every process'}",
               file=sys.stderr, flush=True)
-    if d == 1:
-        return None, 1
-    return Mesh(np.asarray(_mesh_devices(devices, d)), (AXIS,)), d
+    return mesh, d
 
 
 def env_mesh(num_envs: int, devices: Optional[Sequence] = None, note=True):
@@ -98,17 +104,13 @@ def env_mesh(num_envs: int, devices: Optional[Sequence] = None, note=True):
     As :func:`run_mesh`, with the env batch in place of the runs: the most
     devices that divide ``num_envs``; ``mesh`` None when that is 1.
     """
-    devices = list(jax.devices() if devices is None else devices)
-    processes = len({device.process_index for device in devices})
-    d = devices_for(num_envs, len(devices), processes)
+    mesh, d, devices, processes = _block_mesh(num_envs, devices, ENV_AXIS)
     if note and d < len(devices):
         print(f"note: --shard_envs: {num_envs} envs over {len(devices)} devices: using {d} "
               f"device{'s' if d > 1 else ''} ({num_envs // d} envs each), since the envs split into equal "
               f"blocks; a --num_envs divisible by {len(devices) if processes == 1 else processes} uses "
               f"{'them all' if processes == 1 else 'every process'}", file=sys.stderr, flush=True)
-    if d == 1:
-        return None, 1
-    return Mesh(np.asarray(_mesh_devices(devices, d)), (ENV_AXIS,)), d
+    return mesh, d
 
 
 def run_sharding(mesh: Mesh) -> NamedSharding:
@@ -176,16 +178,15 @@ class Placed:
         return getattr(self.compiled, name)
 
 
-def compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh: Mesh):
+def compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape, mesh: Mesh):
     """jit + lower + compile the batched init, chunk and evaluate with the run axis over ``mesh``.
 
-    Returns ``(init, chunk, evaluate, state_shape)``; each program accepts
-    arguments placed anywhere (see :class:`Placed`) and returns sharded arrays.
+    ``state_shape``: ``jax.eval_shape(init_fn, key, hparams)``. Returns ``(init, chunk,
+    evaluate)``; each program accepts arguments placed anywhere (see :class:`Placed`) and
+    returns sharded arrays.
     """
-    state_shape = jax.eval_shape(init_fn, key, hparams)
-    placed = _compile_placed(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape,
-                             state_shardings(mesh, state_shape), run_sharding(mesh))
-    return (*placed, state_shape)
+    return _compile_placed(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape,
+                           state_shardings(mesh, state_shape), run_sharding(mesh))
 
 
 def _compile_placed(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape, state_sh, arg_sh):
@@ -217,13 +218,12 @@ def env_state_shardings(mesh: Mesh, state, num_envs: int):
     return jax.tree_util.tree_map(lambda _: whole, state.replace(env_state=None)).replace(env_state=env)
 
 
-def compile_env_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh: Mesh, num_envs: int):
+def compile_env_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape, mesh: Mesh, num_envs: int):
     """jit + lower + compile one run's init, chunk and evaluate with its env batch over ``mesh``.
 
-    Returns ``(init, chunk, evaluate)`` (see :class:`Placed`). Evaluation
-    runs whole on every device (its envs are made inside the program).
+    ``state_shape`` as for :func:`compile_sharded`. Returns ``(init, chunk, evaluate)`` (see
+    :class:`Placed`). Evaluation runs whole on every device (its envs are made inside the program).
     """
-    state_shape = jax.eval_shape(init_fn, key, hparams)
     return _compile_placed(init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape,
                            env_state_shardings(mesh, state_shape, num_envs), replicated(mesh))
 

@@ -145,16 +145,6 @@ def compile_run(setup: Setup, devices=None) -> Compiled:
     if len(specs) == 1:
         key, hparams = jax.random.key(0), agent.hparams
         init_fn, chunk_fn, evaluate_fn = init_one, chunk_one, evaluate_one
-        if cfg.shard_envs:
-            state_shape = jax.eval_shape(init_fn, key, hparams)
-            mesh, used = distributed.env_mesh(cfg.num_envs, devices)
-            if mesh is not None:
-                # Every device holds the buffer and networks, and its share of the envs.
-                distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, 1), 1,
-                                                mesh.devices.flat, replicated=True)
-                init, chunk, evaluate = distributed.compile_env_sharded(
-                    init_fn, chunk_fn, evaluate_fn, key, hparams, mesh, cfg.num_envs)
-                return Compiled(init, chunk, evaluate, time.perf_counter() - t0, used)
     else:
         key, hparams = sweep.run_keys(specs), sweep.stacked_hparams(agent.hparams, specs)
         axes = _run_axes()
@@ -162,13 +152,23 @@ def compile_run(setup: Setup, devices=None) -> Compiled:
         chunk_fn = jax.vmap(chunk_one, in_axes=(axes,), out_axes=(axes, 0))
         evaluate_fn = jax.vmap(evaluate_one)
     state_shape = jax.eval_shape(init_fn, key, hparams)
+    if cfg.shard_envs:  # one run: config.validate refuses it with --seeds/--sweep
+        mesh, used = distributed.env_mesh(cfg.num_envs, devices)
+        if mesh is not None:
+            # Every device holds the buffer and networks, and its share of the envs.
+            distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, 1), 1,
+                                            mesh.devices.flat, replicated=True)
+            init, chunk, evaluate = distributed.compile_env_sharded(
+                init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape, mesh, cfg.num_envs)
+            return Compiled(init, chunk, evaluate, time.perf_counter() - t0, used)
     if len(specs) > 1:
         # A host (Gymnasium) env steps through a callback on the host: not split over devices.
         mesh, used = distributed.run_mesh(len(specs), jax.local_devices()[:1] if envs.is_host_env(cfg.env) else devices)
         distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, len(specs)), len(specs),
                                         mesh.devices.flat if mesh is not None else jax.local_devices()[:1])
         if mesh is not None:
-            init, chunk, evaluate, _ = distributed.compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams, mesh)
+            init, chunk, evaluate = distributed.compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams,
+                                                                state_shape, mesh)
             return Compiled(init, chunk, evaluate, time.perf_counter() - t0, used)
     init = jax.jit(init_fn).lower(key, hparams).compile()
     chunk = jax.jit(chunk_fn, donate_argnums=0).lower(state_shape).compile()
