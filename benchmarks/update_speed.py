@@ -4,7 +4,9 @@
     python benchmarks/update_speed.py --obs 244 --act 17      # brax humanoid sizes
 
 Also prints the update's FLOPs from XLA's cost analysis and the share of a
-measured fp32 matmul rate (256x256x256) it reaches. Use XLA_FLAGS to compare
+measured fp32 matmul rate (256x256x256) it reaches. The FLOPs are always those
+of the update at dropout 0 (the model's arithmetic): at dropout > 0 the cost
+analysis would also count the integer ops of the mask hash as FLOPs. Use XLA_FLAGS to compare
 compiler settings; compile time is reported apart.
 """
 
@@ -18,6 +20,7 @@ import sys
 sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -71,7 +74,8 @@ def main():
     t = time.perf_counter()
     compiled = jax.jit(run).lower(train, key).compile()
     compile_s = time.perf_counter() - t
-    one = jax.jit(lambda tr, b, k: agent.update(tr, b, k, agent.hparams)).lower(
+    agent0 = make_stac(dataclasses.replace(cfg, dropout=0.0), args.obs, args.act)
+    one = jax.jit(lambda tr, b, k: agent0.update(tr, b, k, agent0.hparams)).lower(
         train, replay_buffer.sample(buf, key, cfg.batch_size), key).compile()
     flops = (one.cost_analysis() or {}).get("flops", float("nan"))
     jax.block_until_ready(compiled(train, key))

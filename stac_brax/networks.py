@@ -14,6 +14,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from stac_brax import threefry
+
 # A floor keeps the NLL finite when the critic becomes very confident; it is
 # far below any return scale, so it only matters numerically.
 SIGMA_FLOOR = 1e-4
@@ -24,7 +26,8 @@ class MCDropout(nn.Module):
     """Inverted dropout whose rate may be a traced array (a swept hyperparameter).
 
     ``flax.linen.Dropout`` needs a Python float rate; this one draws the same
-    Bernoulli keep-mask from the ``dropout`` rng and scales kept units by
+    Bernoulli keep-mask from the ``dropout`` rng (through :mod:`stac_brax.threefry`:
+    ``jax.random.bernoulli``'s bits, cheaper on CPU) and scales kept units by
     1/(1-rate). A Python-float rate of 0 skips the mask; a traced rate of 0
     keeps every unit exactly (x/1).
     """
@@ -36,7 +39,7 @@ class MCDropout(nn.Module):
         if deterministic or (isinstance(self.rate, (int, float)) and self.rate == 0.0):
             return x
         keep = 1.0 - self.rate
-        mask = jax.random.bernoulli(self.make_rng("dropout"), keep, x.shape)
+        mask = threefry.bernoulli(self.make_rng("dropout"), keep, x.shape)
         return jax.lax.select(mask, x / keep, jnp.zeros_like(x))
 
 
