@@ -20,6 +20,9 @@ def test_bits_and_masks_equal_jax_random(shape):
 def test_typed_keys_traced_rates_and_vmap_match_jax_random():
     typed = jax.random.key(11)
     np.testing.assert_array_equal(threefry.bernoulli(typed, 0.9, (64, 8)), jax.random.bernoulli(typed, 0.9, (64, 8)))
+    # The training loop's keys are typed: they take the unrolled hash, not the fallback.
+    jaxpr = str(jax.make_jaxpr(lambda k: threefry.bernoulli(k, 0.9, (64, 8)))(typed))
+    assert "threefry2x32" not in jaxpr and "random_bits" not in jaxpr
 
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     rates = jnp.array([0.5, 0.9, 0.99, 1.0], jnp.float32)
@@ -32,6 +35,7 @@ def test_typed_keys_traced_rates_and_vmap_match_jax_random():
 def test_other_prng_impls_defer_to_jax_random():
     key = jax.random.key(5, impl="rbg")
     np.testing.assert_array_equal(threefry.bernoulli(key, 0.7, (40, 3)), jax.random.bernoulli(key, 0.7, (40, 3)))
+    assert "random_bits" in str(jax.make_jaxpr(lambda k: threefry.bernoulli(k, 0.7, (40, 3)))(key))
 
 
 def test_dropout_mask_is_one_fused_hash_not_a_while_loop():
