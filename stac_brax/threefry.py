@@ -11,7 +11,8 @@ the hash fuses into one XLA elementwise loop: ~0.65 ns per element
 :func:`bernoulli` reproduces ``jax.random.bernoulli`` bit for bit: the same
 counter layout (``iota_2x32_shape``: a 64-bit element index split into two
 uint32 words), the same hash, the same bits-to-float conversion. Keys and
-seeds therefore mean what they meant before, and results are unchanged. Where
+seeds therefore draw the same masks as before; the floats around them may
+round differently, since XLA fuses the mask into other kernels. Where
 that equivalence is not guaranteed (another default PRNG, or
 ``jax_threefry_partitionable`` off), it defers to ``jax.random.bernoulli``.
 """
@@ -53,9 +54,13 @@ def threefry2x32(k1, k2, x1, x2):
     return x[0], x[1]
 
 
+def _is_typed(key) -> bool:
+    return jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+
+
 def _same_bits_as_jax_random(key) -> bool:
     """True where jax.random draws bits the way :func:`random_bits` does."""
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+    if _is_typed(key):
         impl_name = str(jax.random.key_impl(key))
     else:
         impl_name = str(jax.config.jax_default_prng_impl)
@@ -63,7 +68,7 @@ def _same_bits_as_jax_random(key) -> bool:
 
 
 def _key_words(key):
-    data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    data = jax.random.key_data(key) if _is_typed(key) else key
     return data[0], data[1]
 
 
