@@ -140,45 +140,67 @@ def test_redq_target_is_the_min_of_a_random_pair_of_ten():
 
 
 def test_top_belief_and_target_by_hand():
-    z = jnp.array([[[1.0, 3.0]], [[3.0, 7.0]]])  # 2 critics, batch 1, 2 quantiles: mu [2, 5], sigma [1, 2]
-    np.testing.assert_allclose(top_belief(z, -0.5), [[1.5, 4.0]])
+    z = jnp.array([[[1.0, 3.0]], [[3.0, 7.0]]])  # 2 critics, batch 1, 2 quantiles: mu [2, 5]
+    # TOP's sigma: sqrt((z1 - mu)^2 + (z2 - mu)^2) = [sqrt(2), sqrt(8)]
+    np.testing.assert_allclose(top_belief(z, -0.5), [[2.0 - 0.5 * np.sqrt(2.0), 5.0 - 0.5 * np.sqrt(8.0)]], rtol=1e-6)
     np.testing.assert_allclose(top_belief(z, 0.0), [[2.0, 5.0]])
     # In the agent: target per quantile with the current arm's beta.
     agent = AGENTS["topsac"](_cfg("topsac", hidden=(8, 8)), OBS, ACT)
-    values = jnp.stack([jnp.full((25,), 1.0), jnp.full((25,), 3.0)])  # mu 2, sigma 1 at every quantile
+    values = jnp.stack([jnp.full((25,), 1.0), jnp.full((25,), 3.0)])  # mu 2, sigma sqrt(2) at every quantile
     state = _constant_critics(agent.init(jax.random.key(0)), values)
     for arm, beta in enumerate(TOP_ARMS):
         s = state.replace(bandit=state.bandit.replace(arm=jnp.asarray(arm, jnp.int32)))
         y = _target(agent, s, _batch(reward=1.0))
         assert y.shape == (B, 25)
-        np.testing.assert_allclose(y, 1.0 + 0.99 * (2.0 + beta * 1.0), rtol=1e-5)
+        np.testing.assert_allclose(y, 1.0 + 0.99 * (2.0 + beta * np.sqrt(2.0)), rtol=1e-5)
 
 
 # -- TOP's bandit -----------------------------------------------------------------
 
+class _TOPExpWeights:
+    """TOP's ExpWeights.update_dists (tedmoskovitz/TOP, bandit.py) in NumPy, as the reference;
+    plus the 1e-4 this project adds to the std."""
+
+    def __init__(self, arms=3, window=10, lr=0.1, decay=0.9):
+        self.w, self.buffer, self.window, self.lr, self.decay = np.zeros(arms), [], window, lr, decay
+
+    def update(self, arm, feedback):
+        self.buffer = (self.buffer + [feedback])[-self.window:]
+        feedback -= np.mean(self.buffer)
+        norm = np.std(self.buffer) + 1e-4 if len(self.buffer) > 1 else 1.0
+        self.w[arm] *= self.decay
+        self.w[arm] += self.lr * (feedback / norm) / max(np.exp(self.w[arm]), 1e-4)
+
+
 def test_bandit_update_by_hand():
     b = init_bandit(jax.random.key(0))
-    b = bandit_episode_end(b, 10.0)  # first episode: nothing to compare with, no update
+    b = bandit_episode_end(b, 10.0)  # first episode: feedback 10 - 0, alone in its window, centred to 0
     np.testing.assert_array_equal(b.log_weights, [0.0, 0.0, 0.0])
-    assert bool(b.has_prev) and float(b.prev_return) == 10.0
+    assert int(b.num_feedback) == 1 and float(b.prev_return) == 10.0
     b = bandit_episode_end(b.replace(arm=jnp.asarray(1, jnp.int32)), 14.0)
-    # feedback 4, window [4]: centred to 0 -> l[1] = 0.9*0 + 0.1*0 = 0
-    np.testing.assert_allclose(b.log_weights, [0.0, 0.0, 0.0], atol=1e-7)
+    # feedback 4, window [10, 4]: mean 7, std 3 -> f = -3 / 3.0001; l[1] = 0.9*0 + 0.1 f / exp(0)
+    np.testing.assert_allclose(b.log_weights, [0.0, 0.1 * -3.0 / 3.0001, 0.0], rtol=1e-5)
     b = bandit_episode_end(b.replace(arm=jnp.asarray(0, jnp.int32)), 12.0)
-    # feedback -2, window [4, -2]: mean 1, std 3 -> f = -3 / 3.0001; l[0] = 0.1 f / exp(0)
-    np.testing.assert_allclose(b.log_weights, [0.1 * -3.0 / 3.0001, 0.0, 0.0], rtol=1e-5)
-    b = bandit_episode_end(b.replace(arm=jnp.asarray(0, jnp.int32)), 20.0)
-    # feedback 8, window [4, -2, 8]: centred on its mean and scaled by its (population) std
-    window = np.array([4.0, -2.0, 8.0])
-    f = (8.0 - window.mean()) / (window.std() + 1e-4)
-    l0 = 0.9 * (0.1 * -3.0 / 3.0001)
-    np.testing.assert_allclose(b.log_weights[0], l0 + 0.1 * f / np.exp(l0), rtol=1e-5)
-    assert int(b.num_feedback) == 3 and float(b.prev_return) == 20.0
+    # feedback -2, window [10, 4, -2]: mean 4, population std sqrt(24)
+    np.testing.assert_allclose(b.log_weights[0], 0.1 * -6.0 / (np.sqrt(24.0) + 1e-4), rtol=1e-5)
+    assert int(b.num_feedback) == 3 and float(b.prev_return) == 12.0
+
+
+def test_bandit_matches_tops_expweights_over_many_episodes():
+    rng = np.random.default_rng(0)
+    returns, arms = rng.normal(100.0, 30.0, 40), rng.integers(0, 3, 40)
+    ref, prev = _TOPExpWeights(), 0.0
+    b = init_bandit(jax.random.key(0))
+    for ret, arm in zip(returns, arms):
+        b = bandit_episode_end(b.replace(arm=jnp.asarray(arm, jnp.int32)), float(ret))
+        ref.update(arm, float(ret) - prev)  # TOP: feedback = episode_reward - prev_episode_reward
+        prev = float(ret)
+        np.testing.assert_allclose(b.log_weights, ref.w, rtol=1e-4, atol=1e-6)
 
 
 def test_bandit_window_keeps_the_last_ten_feedbacks():
     b = init_bandit(jax.random.key(0))
-    for ret in range(1, 14):  # 12 feedbacks of +1 after the first episode
+    for ret in range(1, 14):  # 13 feedbacks: 1, then ret^2 - (ret - 1)^2 = 2 ret - 1
         b = bandit_episode_end(b, float(ret * ret))
     np.testing.assert_allclose(sorted(np.asarray(b.feedback)), sorted(2.0 * np.arange(4, 14) - 1.0))
 
@@ -201,7 +223,9 @@ def test_bandit_on_episodes_uses_only_finished_envs_in_order():
     for x, y in zip(jax.tree_util.tree_leaves(same), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(x, y)
     b = bandit_on_episodes(b, jnp.array([5.0, 6.0, 9.0]), jnp.array([1.0, 0.0, 1.0]))
-    assert int(b.num_feedback) == 1 and float(b.prev_return) == 9.0 and float(b.feedback[0]) == 4.0
+    # Feedbacks 5 - 0 and 9 - 5; the unfinished env's 6 is skipped.
+    assert int(b.num_feedback) == 2 and float(b.prev_return) == 9.0
+    np.testing.assert_array_equal(b.feedback[:2], [5.0, 4.0])
 
 
 # -- config --------------------------------------------------------------------------

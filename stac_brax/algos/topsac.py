@@ -3,7 +3,7 @@
 Two quantile critics Z_1, Z_2 (M = 25 quantiles each). Per quantile m, their
 mean and spread give a belief with optimism beta:
 
-    mu_m = (z_1m + z_2m) / 2,   sigma_m = |z_1m - z_2m| / 2  (std over the two critics),
+    mu_m = (z_1m + z_2m) / 2,   sigma_m = sqrt((z_1m - mu_m)^2 + (z_2m - mu_m)^2) = |z_1m - z_2m| / sqrt(2),
     belief_m(s, a) = mu_m + beta sigma_m.
 
 TD target per quantile, from the lagged critics at a' ~ pi(.|s'):
@@ -18,6 +18,10 @@ beta is chosen by an exponential-weights bandit over the arms [-1, -0.5, 0]
 (Table 4), re-drawn after each finished training episode and fed with the
 change in episode return since the previous episode (TOP's ExpWeights: feedback
 centred on and scaled by the last ``window`` feedbacks, lr 0.1, decay 0.9).
+sigma and the feedback follow TOP's reference code (tedmoskovitz/TOP,
+``mujoco/top.py`` and ``train_top_agent.py``): its sigma is the two critics'
+squared deviations summed, not averaged, and its first episode's feedback is
+that episode's return against a previous return of 0.
 The bandit state lives in the train state and is updated inside the compiled
 loop by the agent's ``on_episodes`` hook.
 """
@@ -49,8 +53,7 @@ class BanditState:
     arm: jax.Array  # int32 (), the arm in use
     feedback: jax.Array  # (W,) ring buffer of the last W feedbacks
     num_feedback: jax.Array  # int32 (), feedbacks received (ring index = num_feedback % W)
-    prev_return: jax.Array  # float32 (), the previous finished episode's return
-    has_prev: jax.Array  # bool (), whether a previous episode exists
+    prev_return: jax.Array  # float32 (), the previous finished episode's return (0 before the first)
     key_data: jax.Array  # uint32 raw PRNG key of the arm draws (raw so checkpoints need no key type)
 
 
@@ -69,7 +72,6 @@ def init_bandit(key, num_arms: int = len(TOP_ARMS), window: int = BANDIT_WINDOW)
         feedback=jnp.zeros((window,), jnp.float32),
         num_feedback=jnp.zeros((), jnp.int32),
         prev_return=jnp.zeros((), jnp.float32),
-        has_prev=jnp.zeros((), bool),
         key_data=_raw(k_next),
     )
 
@@ -84,7 +86,8 @@ def bandit_feedback(b: BanditState, feedback, lr=BANDIT_LR, decay=BANDIT_DECAY) 
 
     The bandit is non-stationary (the critics and policy change), so the
     feedback is centred on the mean of the last W feedbacks (itself included)
-    and divided by their std (+1e-4; 1 while only one is stored):
+    and divided by their std (1 while only one is stored; +1e-4, which TOP
+    leaves out, so that W equal feedbacks do not divide by 0):
         f = (feedback - mean) / (std + 1e-4),
         l[arm] <- decay l[arm] + lr f / max(exp(decay l[arm]), 1e-4).
     """
@@ -110,9 +113,8 @@ def bandit_draw(b: BanditState) -> BanditState:
 
 def bandit_episode_end(b: BanditState, episode_return) -> BanditState:
     """After a training episode: learn from its return's improvement, then draw beta anew."""
-    b = jax.lax.cond(b.has_prev, lambda b: bandit_feedback(b, episode_return - b.prev_return), lambda b: b, b)
-    b = bandit_draw(b)
-    return b.replace(prev_return=jnp.asarray(episode_return, jnp.float32), has_prev=jnp.ones((), bool))
+    b = bandit_draw(bandit_feedback(b, episode_return - b.prev_return))
+    return b.replace(prev_return=jnp.asarray(episode_return, jnp.float32))
 
 
 def bandit_on_episodes(b: BanditState, episode_returns, done) -> BanditState:
@@ -132,11 +134,12 @@ def bandit_on_episodes(b: BanditState, episode_returns, done) -> BanditState:
 def top_belief(z, beta):
     """mu + beta sigma per quantile over the two critics; z: (2, b, M) -> (b, M).
 
-    sigma is written |z_1 - z_2| / 2 rather than ``jnp.std``: equal at every
-    point, but std's gradient is 0/0 = NaN where the critics agree exactly,
-    which poisons the policy gradient even when beta = 0.
+    sigma is TOP's sqrt((z_1 - mu)^2 + (z_2 - mu)^2), written |z_1 - z_2| / sqrt(2):
+    equal at every point, but the square root's gradient is 0/0 = NaN where
+    the critics agree exactly, which poisons the policy gradient even when beta = 0.
+    (TOP adds 1e-4 under the root instead, which biases sigma up by up to 0.01.)
     """
-    return 0.5 * (z[0] + z[1]) + beta * 0.5 * jnp.abs(z[0] - z[1])
+    return 0.5 * (z[0] + z[1]) + beta * jnp.abs(z[0] - z[1]) / jnp.sqrt(2.0)
 
 
 def make_topsac(cfg, obs_size: int, action_size: int):
