@@ -25,19 +25,24 @@ class EnvPreset:
     dropout: float
     total_steps: int
     tqc_drop: int  # TQC's quantiles dropped per critic, out of 25 (Table 5's n_drop)
+    gym_id: str  # the task's Gymnasium id, the name Table 5 gives
+    episode_length: int = 1000  # the Gymnasium id's registered time limit
 
 
-# Table 5 (target entropy, beta, dropout, TQC quantile drop); 300k steps, 50k for the pendulum.
+# Table 5 (target entropy, beta, dropout, TQC quantile drop); 300k steps, 50k for the pendulum;
+# Gymnasium's time limits (BipedalWalker's 1600 and 2000 steps, 1000 for the MuJoCo tasks).
 PRESETS = {
-    "ant": EnvPreset(-4.0, 0.5, 0.01, 300_000, 5),
-    "halfcheetah": EnvPreset(-3.0, 0.25, 0.0, 300_000, 0),
-    "hopper": EnvPreset(-1.0, 0.5, 0.005, 300_000, 5),
-    "humanoid": EnvPreset(-8.0, 1.0, 0.01, 300_000, 12),
-    "inverted_double_pendulum": EnvPreset(-1.0, 1.0, 0.01, 50_000, 3),
-    "walker2d": EnvPreset(-3.0, 0.5, 0.0, 300_000, 5),
-    "BipedalWalker-v3": EnvPreset(-2.0, 0.5, 0.005, 300_000, 3),
-    "BipedalWalkerHardcore-v3": EnvPreset(-2.0, 0.0, 0.0, 300_000, 1),
+    "ant": EnvPreset(-4.0, 0.5, 0.01, 300_000, 5, "Ant-v4"),
+    "halfcheetah": EnvPreset(-3.0, 0.25, 0.0, 300_000, 0, "HalfCheetah-v4"),
+    "hopper": EnvPreset(-1.0, 0.5, 0.005, 300_000, 5, "Hopper-v4"),
+    "humanoid": EnvPreset(-8.0, 1.0, 0.01, 300_000, 12, "Humanoid-v4"),
+    "inverted_double_pendulum": EnvPreset(-1.0, 1.0, 0.01, 50_000, 3, "InvertedDoublePendulum-v4"),
+    "walker2d": EnvPreset(-3.0, 0.5, 0.0, 300_000, 5, "Walker2d-v4"),
+    "BipedalWalker-v3": EnvPreset(-2.0, 0.5, 0.005, 300_000, 3, "BipedalWalker-v3", 1600),
+    "BipedalWalkerHardcore-v3": EnvPreset(-2.0, 0.0, 0.0, 300_000, 1, "BipedalWalkerHardcore-v3", 2000),
 }
+_PRESET_BY_GYM_ID = {preset.gym_id.lower(): preset for preset in PRESETS.values()}
+DEFAULT_EPISODE_LENGTH = 1000
 # Baselines' dropout when --dropout is not given: DroQ's 0.01 (Table 4), none for the others.
 BASELINE_DROPOUT = {"sac": 0.0, "droq": 0.01, "tqc": 0.0, "topsac": 0.0, "redq": 0.0}
 # TQC's quantiles dropped per critic on envs without a preset (TQC paper's default).
@@ -70,7 +75,7 @@ class Config:
     start_steps: int = 10_000
     """Transitions collected with uniformly random actions before any update."""
     buffer_size: int = 1_000_000
-    """Replay capacity in transitions (allocated: min(buffer_size, total_steps))."""
+    """Replay capacity in transitions (allocated: min(buffer_size, total_steps + num_envs))."""
     batch_size: int = 256
     """Minibatch size of each gradient update."""
     eval_every: int = 5_000
@@ -111,8 +116,8 @@ class Config:
     """Target-critic smoothing rho: theta_bar <- rho*theta_bar + (1-rho)*theta."""
     hidden: tuple = (256, 256)
     """Hidden layer widths of critic and policy."""
-    episode_length: int = 1000
-    """Time limit in env steps (reaching it is truncation, which still bootstraps)."""
+    episode_length: Optional[int] = None
+    """Time limit in env steps; reaching it is truncation, which still bootstraps (preset: the task's Gymnasium limit, 1000 for the MuJoCo tasks, 1600 BipedalWalker, 2000 BipedalWalkerHardcore; gym:<id> envs their registered limit; else 1000)."""
     eval_deterministic: bool = True
     """Evaluate with the policy's mean action and dropout off (else sample, dropout on)."""
     checkpoint_every: Optional[int] = None
@@ -125,9 +130,11 @@ class Config:
     # -- derived values -------------------------------------------------------
     @property
     def preset(self) -> Optional[EnvPreset]:
-        """Table 5's values for the env's task; faster variants (``hopper_fast``) and
-        Brax's versions (``brax:hopper``) of a paper task take that task's."""
-        return PRESETS.get(self.env) or PRESETS.get(self.env.removeprefix("brax:").removesuffix("_fast"))
+        """Table 5's values for the env's task; faster variants (``hopper_fast``),
+        Brax's versions (``brax:hopper``) and the Gymnasium originals through the
+        bridge (``gym:Hopper-v4``) of a paper task take that task's."""
+        name = self.env.removeprefix("brax:").removeprefix("gym:").removesuffix("_fast")
+        return PRESETS.get(self.env) or PRESETS.get(name) or _PRESET_BY_GYM_ID.get(name.lower())
 
     @property
     def steps_per_chunk(self) -> int:
@@ -153,6 +160,8 @@ class Config:
                 updates["dropout"] = preset.dropout if preset else DEFAULT_DROPOUT
         if self.quantile_drop is None:
             updates["quantile_drop"] = preset.tqc_drop if preset else DEFAULT_TQC_DROP
+        if self.episode_length is None:
+            updates["episode_length"] = preset.episode_length if preset else _registered_time_limit(self.env)
         if self.target_entropy is None:
             if preset is not None:
                 updates["target_entropy"] = preset.target_entropy
@@ -177,6 +186,20 @@ class Config:
             if name in d:
                 d[name] = tuple(d[name])
         return cls(**d)
+
+
+def _registered_time_limit(env: str) -> int:
+    """A ``gym:<id>`` env's registered max_episode_steps; 1000 for every other env."""
+    if env.startswith("gym:"):
+        import gymnasium
+
+        try:
+            limit = gymnasium.spec(env.removeprefix("gym:")).max_episode_steps
+        except gymnasium.error.Error:  # an unknown id: refused later, by name, when the env is built
+            limit = None
+        if limit:
+            return int(limit)
+    return DEFAULT_EPISODE_LENGTH
 
 
 def field_docs() -> dict:
