@@ -25,6 +25,12 @@ def test_critic_shapes_and_sigma_floor():
     mu, sigma = critic.apply(params, obs, act, deterministic=True)
     assert mu.shape == (8,) and sigma.shape == (8,)
     assert bool(jnp.all(sigma >= SIGMA_FLOOR))
+    # Where softplus(raw) underflows, sigma is the floor (and the NLL stays finite).
+    head = params["params"]["Dense_0"]
+    low = {"params": dict(params["params"], Dense_0={"kernel": head["kernel"].at[:, 1].set(0.0),
+                                                     "bias": head["bias"].at[1].set(-200.0)})}
+    _, sigma = critic.apply(low, obs, act, deterministic=True)
+    np.testing.assert_allclose(np.asarray(sigma), SIGMA_FLOOR, rtol=1e-6)
     # The paper's block: Dense, Dropout, LayerNorm, ReLU twice, then Dense(2).
     block = params["params"]["HiddenBlock_0"]
     assert set(block) == {"Dense_0", "LayerNorm_0", "Dense_1", "LayerNorm_1"}
@@ -49,16 +55,20 @@ def test_dropout_is_active_unless_deterministic_or_rate_zero():
         b = critic.apply(params, obs, act, deterministic=False, rngs={"dropout": jax.random.key(2)})[0]
         assert (not np.allclose(a, b)) == expect_random, rate
         # deterministic=True switches dropout off whatever the key.
-        c = critic.apply(params, obs, act, deterministic=True)[0]
-        d = critic.apply(params, obs, act, deterministic=True)[0]
+        c = critic.apply(params, obs, act, deterministic=True, rngs={"dropout": jax.random.key(1)})[0]
+        d = critic.apply(params, obs, act, deterministic=True, rngs={"dropout": jax.random.key(2)})[0]
         np.testing.assert_array_equal(c, d)
+        assert (not np.allclose(a, c)) == expect_random, rate
+
+
+def _agent_cfg(target_dropout):
+    from tests.conftest import TINY
+
+    return dataclasses.replace(TINY, dropout=0.3, target_dropout=target_dropout)
 
 
 def _agent(target_dropout):
-    from tests.conftest import TINY
-
-    cfg = dataclasses.replace(TINY, dropout=0.3, target_dropout=target_dropout)
-    return make_stac(cfg, OBS, ACT)
+    return make_stac(_agent_cfg(target_dropout), OBS, ACT)
 
 
 def test_target_dropout_switch():
@@ -81,6 +91,11 @@ def test_acting_samples_with_dropout_and_deterministic_is_repeatable():
     a1 = agent.act(state, obs, jax.random.key(1))
     a2 = agent.act(state, obs, jax.random.key(2))
     assert not np.allclose(a1, a2)
+    # Same parameters and key (so the same Gaussian noise): only the policy's dropout differs.
+    no_dropout = make_stac(dataclasses.replace(_agent_cfg(True), dropout=0.0), OBS, ACT)
+    a0 = no_dropout.act(state, obs, jax.random.key(1))
+    assert not np.allclose(a1, a0)
+    np.testing.assert_array_equal(a0, no_dropout.act(state, obs, jax.random.key(1)))
     d1 = agent.act(state, obs, jax.random.key(1), deterministic=True)
     d2 = agent.act(state, obs, jax.random.key(2), deterministic=True)
     np.testing.assert_array_equal(d1, d2)
