@@ -15,6 +15,12 @@ runs ``cfg.eval_episodes`` fresh envs for one episode each (up to
   Returns of time-limited episodes are cut at the limit (no bootstrap), which
   makes the last ~1/(1-gamma) steps look overestimated; ``value_error_start``
   reports the error at t = 0 alone, the paper's "beginning of episodes".
+  With ``eval_deterministic`` (the default) a_t is the mean action and
+  log pi(a_t|s_t) is the density there, the mode: it is higher than the
+  policy's average log-density, so the subtracted entropy term makes G a little
+  lower and the error a little higher than with sampled actions, by about
+  alpha * (log pi(mode) - E log pi) / (1 - gamma). The paper does not say which
+  one it used; ``--no-eval_deterministic`` samples (dropout on).
 
 Its pieces (``make_rollout`` -> :class:`Trajectory`, ``discounted_soft_returns``,
 ``episode_stats``, ``summarize_episodes``) are shared with
