@@ -134,7 +134,7 @@ class Config:
         Brax's versions (``brax:hopper``) and the Gymnasium originals through the
         bridge (``gym:Hopper-v4``) of a paper task take that task's."""
         name = self.env.removeprefix("brax:").removeprefix("gym:").removesuffix("_fast")
-        return PRESETS.get(self.env) or PRESETS.get(name) or _PRESET_BY_GYM_ID.get(name.lower())
+        return PRESETS.get(name) or _PRESET_BY_GYM_ID.get(name.lower())
 
     @property
     def steps_per_chunk(self) -> int:

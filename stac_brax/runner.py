@@ -79,9 +79,10 @@ def prepare(cfg: Config) -> Setup:
         cfg = dataclasses.replace(cfg, env=envs.canonical_name(cfg.env))
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    config_lib.validate(cfg.resolved(action_size=1))
+    early = cfg.resolved(action_size=1)
+    config_lib.validate(early)
     # The time limit is needed to build the env; the rest of the presets need its action size.
-    cfg = dataclasses.replace(cfg, episode_length=cfg.resolved(action_size=1).episode_length)
+    cfg = dataclasses.replace(cfg, episode_length=early.episode_length)
     # A batch of runs vmaps the env step: the Gymnasium bridge then needs its vmappable callback.
     options = {"callback": "pure"} if envs.is_host_env(cfg.env) and sweep.num_runs(cfg) > 1 else {}
     if cfg.shard_envs and envs.is_host_env(cfg.env):
