@@ -14,7 +14,9 @@ Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
   table2_mean_return.{md,csv}    eval return averaged over the whole run, mean +- std over seeds
   returns_<env>.png              eval return against transitions, mean with shaded std over seeds
   value_error_<env>.png          value-estimation error (critic mu minus realised soft return)
-One row per env, one column per setting.
+One row per env, one column per setting. With ``--paper`` the tables also get
+the paper's own figures (Tables 1-2, stac_brax/paper_results.py) in a column
+"<ALGO> (paper)" beside each algorithm of the report, for the paper's tasks.
 """
 
 from __future__ import annotations
@@ -25,11 +27,11 @@ import io
 import sys
 from collections import defaultdict
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import numpy as np
 
-from stac_brax import run_io
+from stac_brax import paper_results, run_io
 from stac_brax.config import ConfigError
 
 # Config fields that never make two runs different settings.
@@ -81,18 +83,61 @@ def group_runs(runs: list) -> dict:
     return dict(cells)
 
 
-def _mean_std(values) -> tuple:
+class Figure(NamedTuple):
+    """One table cell: mean and std over n seeds (std None where the paper gives a mean only)."""
+
+    mean: float
+    std: Optional[float]
+    n: int
+    from_paper: bool = False
+
+
+def _mean_std(values) -> Figure:
     values = np.asarray(values, dtype=float)
-    return float(np.mean(values)), float(np.std(values)), len(values)
+    return Figure(float(np.mean(values)), float(np.std(values)), len(values))
 
 
-def tables(cells: dict) -> dict:
-    """{"final": {env: {setting: (mean, std, n)}}, "average": ...} over each cell's seeds."""
+def paper_figures(cells: dict, table: dict) -> dict:
+    """{env: {"<ALGO> (paper)": Figure}}: the paper's figure for each algorithm and task of ``cells``.
+
+    ``table`` is paper_results.FINAL_RETURN or AVERAGE_RETURN. Envs that are
+    not one of the paper's tasks, algorithms it did not run (REDQ, DroQ at a
+    UTD other than 1 or 5) and figures it does not give are left out.
+    """
+    out = defaultdict(dict)
+    for env, by_setting in cells.items():
+        row = table.get(paper_results.task_id(env), {})
+        for runs in by_setting.values():
+            column = paper_results.paper_column(runs[0].config)
+            if column in row:
+                mean, std = row[column] if isinstance(row[column], tuple) else (row[column], None)
+                out[env][f"{column} (paper)"] = Figure(mean, std, paper_results.RUNS_PER_FIGURE, True)
+    return dict(out)
+
+
+def tables(cells: dict, paper: bool = False) -> dict:
+    """{"final": {env: {setting: Figure}}, "average": ...} over each cell's seeds.
+
+    ``paper``: add the paper's own Table 1 / Table 2 figures beside each algorithm.
+    """
     final = {env: {label: _mean_std([r.rows[-1]["eval_return"] for r in runs]) for label, runs in by_setting.items()}
              for env, by_setting in cells.items()}
     average = {env: {label: _mean_std([np.mean([row["eval_return"] for row in r.rows]) for r in runs])
                      for label, runs in by_setting.items()} for env, by_setting in cells.items()}
+    if paper:
+        for ours, theirs in ((final, paper_results.FINAL_RETURN), (average, paper_results.AVERAGE_RETURN)):
+            for env, figures in paper_figures(cells, theirs).items():
+                ours[env].update(figures)
     return {"final": final, "average": average}
+
+
+def _cell_text(figure: Figure) -> str:
+    # The paper's figures are printed as it prints them, ours to one decimal.
+    number = "{:g}" if figure.from_paper else "{:.1f}"
+    text = number.format(figure.mean)
+    if figure.std is not None:
+        text += " +- " + number.format(figure.std)
+    return f"{text} (n={figure.n})"
 
 
 def table_markdown(table: dict, title: str) -> str:
@@ -100,7 +145,7 @@ def table_markdown(table: dict, title: str) -> str:
     lines = [f"**{title}** (mean +- std over seeds; n = seeds)", "",
              "| env | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for env, row in sorted(table.items()):
-        cells = [f"{row[c][0]:.1f} +- {row[c][1]:.1f} (n={row[c][2]})" if c in row else "" for c in columns]
+        cells = [_cell_text(row[c]) if c in row else "" for c in columns]
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -110,8 +155,9 @@ def table_csv(table: dict) -> str:
     writer = csv.writer(buf)
     writer.writerow(["env", "setting", "mean", "std", "seeds"])
     for env, row in sorted(table.items()):
-        for label, (mean, std, n) in sorted(row.items()):
-            writer.writerow([env, label, f"{mean:.4f}", f"{std:.4f}", n])
+        for label, figure in sorted(row.items()):
+            std = "" if figure.std is None else f"{figure.std:.4f}"
+            writer.writerow([env, label, f"{figure.mean:.4f}", std, figure.n])
     return buf.getvalue()
 
 
@@ -152,11 +198,14 @@ def plot_batch(batch_dir: Path, path: Path) -> None:
         plot_cells(by_setting, "eval_return", path, f"{env}: eval return", "episode return")
 
 
-def write_report(paths, out: Path) -> list:
-    """Writes the tables and figures of the runs under ``paths`` to ``out``; returns the files."""
+def write_report(paths, out: Path, paper: bool = False) -> list:
+    """Writes the tables and figures of the runs under ``paths`` to ``out``; returns the files.
+
+    ``paper``: the tables also get the paper's figures beside each algorithm.
+    """
     cells = group_runs(find_runs(paths))
     out.mkdir(parents=True, exist_ok=True)
-    both = tables(cells)
+    both = tables(cells, paper)
     written = []
     for key, stem, title in (("final", "table1_final_return", "Table 1: final eval return"),
                              ("average", "table2_mean_return", "Table 2: eval return averaged over the run")):
@@ -176,10 +225,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m stac_brax.report", description=__doc__.split("\n\n")[0])
     parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     parser.add_argument("--out", help="output directory (default: RUN_DIR/report of the first RUN_DIR)")
+    parser.add_argument("--paper", action="store_true",
+                        help="add the paper's Table 1/2 figures beside each algorithm, for the paper's tasks")
     args = parser.parse_args(argv)
     try:
         out = Path(args.out) if args.out else Path(args.run_dirs[0]) / "report"
-        written = write_report(args.run_dirs, out)
+        written = write_report(args.run_dirs, out, args.paper)
     except ConfigError as err:
         print(f"report: error: {err}", file=sys.stderr)
         return 2

@@ -99,10 +99,18 @@ def write_metrics_csv(path: Path, rows: list[dict]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
+def _number(text: str):
+    # Counts stay ints, so that a resumed run rewrites its earlier rows as they were written.
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)
+
+
 def read_metrics_csv(path: Path) -> list[dict]:
-    """Rows of a metrics.csv, values as floats."""
+    """Rows of a metrics.csv, values as numbers (int where the text is an integer, else float)."""
     with open(path, newline="") as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def save_checkpoint(path: Path, state) -> None:

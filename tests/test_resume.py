@@ -56,6 +56,9 @@ def test_resume_from_a_mid_run_snapshot_equals_the_uninterrupted_run(tiny_setup,
     assert without_timings(resumed.rows) == without_timings(tiny_run.rows)
     final = run_io.read_metrics_csv(snapshot / "metrics.csv")
     assert [r["env_steps"] for r in final] == [1000, 2000, 3000]  # no duplicated or missing rows
+    # The rows read back and rewritten keep their integer counts as written ("1000", not "1000.0").
+    counts = [line.split(",")[0] for line in (snapshot / "metrics.csv").read_text().splitlines()]
+    assert counts == ["env_steps", "1000", "2000", "3000"]
     for a, b in zip(jax.tree_util.tree_leaves(resumed.loop_state.train),
                     jax.tree_util.tree_leaves(tiny_run.loop_state.train)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -1,0 +1,76 @@
+"""The report's tables over hand-made run directories: seeds grouped into cells,
+and the paper's own figures beside each algorithm with ``--paper``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stac_brax import paper_results, report, run_io
+from stac_brax.config import Config
+
+
+def make_run(path, returns, **config):
+    """A run directory as train.py leaves it: config.json, and a metrics.csv with one row per eval."""
+    path.mkdir(parents=True)
+    run_io.write_json(path / "config.json", Config(**config).to_dict())
+    rows = [{"env_steps": 1000 * (i + 1), "eval_return": float(r), "value_error": 0.5 * i}
+            for i, r in enumerate(returns)]
+    run_io.write_metrics_csv(path / "metrics.csv", rows)
+    return path
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    for seed, returns in enumerate([(10, 30), (20, 50)]):
+        make_run(root / f"hopper-sac-{seed}", returns, env="hopper", algo="sac", seed=seed)
+        make_run(root / f"hopper-stac-{seed}", [r + 100 for r in returns], env="hopper", algo="stac", seed=seed)
+    make_run(root / "hopper-droq", (5, 6), env="hopper", algo="droq", utd=5)
+    make_run(root / "hopper-redq", (7, 8), env="hopper", algo="redq")
+    make_run(root / "pendulum-sac", (1, 2), env="inverted_pendulum", algo="sac")  # not one of the paper's tasks
+    return root
+
+
+def csv_rows(path):
+    lines = path.read_text().splitlines()
+    assert lines[0] == "env,setting,mean,std,seeds"
+    return {tuple(line.split(",")[:2]): line.split(",")[2:] for line in lines[1:]}
+
+
+def test_tables_group_seeds_and_leave_the_paper_out_by_default(runs, tmp_path):
+    report.write_report([runs], tmp_path)
+    final = csv_rows(tmp_path / "table1_final_return.csv")
+    assert set(final) == {("hopper", "SAC"), ("hopper", "STAC"), ("hopper", "DROQ"), ("hopper", "REDQ"),
+                          ("inverted_pendulum", "SAC")}
+    assert final["hopper", "SAC"] == [f"{np.mean([30, 50]):.4f}", f"{np.std([30, 50]):.4f}", "2"]
+    average = csv_rows(tmp_path / "table2_mean_return.csv")
+    assert average["hopper", "STAC"] == [f"{np.mean([120, 135]):.4f}", f"{np.std([120, 135]):.4f}", "2"]
+    assert "paper" not in (tmp_path / "table1_final_return.md").read_text()
+
+
+def test_paper_figures_beside_each_algorithm_of_the_papers_tasks(runs, tmp_path):
+    assert report.main([str(runs), "--out", str(tmp_path), "--paper"]) == 0
+    final = csv_rows(tmp_path / "table1_final_return.csv")
+    # Hopper-v4 in Table 1: SAC 1675 +- 1113, STAC 2649 +- 1059, DroQ at G = 5 1568 +- 976.
+    assert final["hopper", "SAC (paper)"] == ["1675.0000", "1113.0000", "5"]
+    assert final["hopper", "STAC (paper)"] == ["2649.0000", "1059.0000", "5"]
+    assert final["hopper", "DROQ G=5 (paper)"] == ["1568.0000", "976.0000", "5"]
+    # REDQ is not in the paper's tables, and inverted_pendulum is not one of its tasks.
+    assert {setting for env, setting in final if "paper" in setting} == {
+        "SAC (paper)", "STAC (paper)", "DROQ G=5 (paper)"}
+    assert not any(env == "inverted_pendulum" and "paper" in setting for env, setting in final)
+    # Table 2 gives means only: no std.
+    average = csv_rows(tmp_path / "table2_mean_return.csv")
+    assert average["hopper", "SAC (paper)"] == ["1029.8800", "", "5"]
+    assert average["hopper", "STAC (paper)"] == ["1956.8000", "", "5"]
+    markdown = (tmp_path / "table1_final_return.md").read_text()
+    assert "| hopper |" in markdown and "2649 +- 1059 (n=5)" in markdown
+    assert "1029.88 (n=5)" in (tmp_path / "table2_mean_return.md").read_text()
+
+
+@pytest.mark.parametrize("env, task", [("hopper", "Hopper-v4"), ("gym:Hopper-v4", "Hopper-v4"),
+                                       ("brax:walker2d", "Walker2d-v4"), ("humanoid_fast", "Humanoid-v4"),
+                                       ("inverted_pendulum", None)])
+def test_env_names_map_to_the_papers_tasks(env, task):
+    assert paper_results.task_id(env) == task
