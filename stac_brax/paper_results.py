@@ -11,6 +11,8 @@ from typing import Optional
 
 from stac_brax.config import Config
 
+COLUMNS = ("DROQ G=1", "DROQ G=5", "SAC", "STAC", "TOPSAC", "TQC")  # the algorithms of both tables
+
 # Table 1: episodic return at the end of training, (mean, std) over 5 runs.
 # Ant-v4 and BipedalWalker-v3 are left out: their rows are garbled in the
 # paper's text (shared/paper/stac-paper.txt), so no figure of theirs can be
@@ -62,7 +64,7 @@ def paper_column(config: dict) -> Optional[str]:
     algo = config["algo"].upper()
     if algo == "DROQ":
         return f"DROQ G={config['utd']}" if config["utd"] in (1, 5) else None
-    return algo if algo in FINAL_RETURN["Hopper-v4"] else None
+    return algo if algo in COLUMNS else None
 
 
 def task_id(env: str) -> Optional[str]:
