@@ -34,18 +34,16 @@ import sys
 sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 import argparse
-import subprocess
-import time
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.pinned import launch_all, usable_cores
 from stac_brax import run_io
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ((16, Fraction(1)), (64, Fraction(1, 4)), (256, Fraction(1, 16)))
-SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
 def config_name(num_envs: int, utd: Fraction) -> str:
@@ -63,27 +61,6 @@ def run_command(env: str, num_envs: int, utd: Fraction, seed: int, updates: int,
             "--start_steps", str(start_steps),
             "--buffer_size", str(min(total, 1_000_000)), "--eval_every", str(total // evals),
             "--out", str(run_dir), "--overwrite", "--no_progress"]
-
-
-def launch_all(jobs: list, cores: int, nice: int) -> None:
-    """Runs ``(command, log path)`` jobs, one per core at a time, each pinned to its core."""
-    free, running = list(range(cores)), {}
-    env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
-    while jobs or running:
-        while jobs and free:
-            core = free.pop(0)
-            command, log = jobs.pop(0)
-            print(f"core {core}: {' '.join(command[1:])}", flush=True)
-            with open(log, "a") as out:
-                running[core] = subprocess.Popen(["taskset", "-c", str(core), "nice", "-n", str(nice), *command],
-                                                 stdout=out, stderr=subprocess.STDOUT, env=env)
-        time.sleep(5)
-        for core, proc in list(running.items()):
-            if proc.poll() is not None:
-                if proc.returncode != 0:
-                    print(f"core {core}: exit {proc.returncode}; see its log", flush=True)
-                del running[core]
-                free.append(core)
 
 
 def time_to_return(rows: list, target: float):
@@ -145,7 +122,7 @@ def main():
     p.add_argument("--updates", type=int, default=100_000, help="gradient updates per run")
     p.add_argument("--evals", type=int, default=20, help="evaluations per run")
     p.add_argument("--start_steps", type=int, default=10_000, help="random transitions before the updates")
-    p.add_argument("--cores", type=int, default=len(os.sched_getaffinity(0)))
+    p.add_argument("--cores", type=int, default=len(usable_cores()))
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "utd"))
     p.add_argument("--report", action="store_true", help="only the table and plot of the runs that exist")
@@ -161,7 +138,7 @@ def main():
                     continue
                 d.parent.mkdir(parents=True, exist_ok=True)
                 jobs.append((run_command(args.env, n, u, seed, args.updates, args.evals, d, args.start_steps), d.parent / f"seed{seed}.log"))
-        launch_all(jobs, args.cores, args.nice)
+        launch_all(jobs, usable_cores()[:args.cores], args.nice)
     runs = {name: [run_io.read_metrics_csv(d / "metrics.csv") for d in seed_dirs if (d / "metrics.csv").exists()]
             for name, seed_dirs in dirs.items()}
     runs = {name: seeds for name, seeds in runs.items() if seeds}

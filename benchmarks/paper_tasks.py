@@ -1,0 +1,169 @@
+"""The paper's tasks, STAC and SAC, 5 seeds each at the paper's budgets: the batches of results/.
+
+    python benchmarks/paper_tasks.py              # train every batch not yet done, one per core
+    python benchmarks/paper_tasks.py --status     # each batch's progress, as a Markdown table
+    python benchmarks/paper_tasks.py --only walker2d halfcheetah
+
+Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
+program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
+16 envs, UTD 1, an evaluation every ``eval_every`` transitions. Batches go
+through a queue, one pinned to each core, XLA single-threaded, at ``--nice``
+(benchmarks/pinned.py); a batch runs on a single core, rather than as
+``--workers 2``, because five seeds split 3 + 2 would leave one core idle for
+the last part of each batch. A batch with a ``summary.json`` is done and
+skipped; one with a resume state continues with ``--resume``; one that another
+live process is writing is skipped. Stop the command at any time (its batches
+keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
+again to continue.
+
+``--status`` reads only metrics.csv: per batch, the transitions of the least
+advanced seed, the mean +- std over seeds of the last evaluation every seed
+has reached and of the evaluations averaged up to it, and the training rate
+(transitions per second per seed, from ``train_seconds``).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# Run as a script, Python puts benchmarks/ first on sys.path, where benchmarks/envs.py
+# would shadow the envs package: look up imports from the repository root instead.
+sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from benchmarks.pinned import launch_all, usable_cores
+from stac_brax import run_io
+from stac_brax.config import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+SEEDS = 5
+ALGOS = ("stac", "sac")
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """One paper task: the short name of its batches, the ``--env`` it trains on, budget and evaluation spacing."""
+
+    name: str
+    env: str
+    total_steps: int = 300_000
+    eval_every: int = 5_000
+
+
+# In the campaign's order. humanoid and InvertedDoublePendulum-v4 train through the
+# Gymnasium bridge (MuJoCo C, exact v4): for humanoid it steps faster and compiles in
+# seconds where the MJX model takes minutes (docs/envs.md).
+TASKS = (
+    Task("hopper", "hopper"),
+    Task("walker2d", "walker2d"),
+    Task("halfcheetah", "halfcheetah"),
+    Task("humanoid", "gym:Humanoid-v4"),
+    Task("ant", "ant"),
+    Task("InvertedDoublePendulum-v4", "gym:InvertedDoublePendulum-v4", total_steps=50_000, eval_every=2_500),
+)
+
+
+def run_dir(task: Task, algo: str, out: Path) -> Path:
+    """Where a task's batch lives: ``<out>/<task>-<algo>-<budget>k``."""
+    return Path(out) / f"{task.name}-{algo}-{task.total_steps // 1000}k"
+
+
+def batch_command(task: Task, algo: str, directory: Path) -> list:
+    """The train.py command of one batch, or its resume if it left a resume state."""
+    if (directory / run_io.RESUME_FILE).exists():
+        return [sys.executable, ROOT / "train.py", "--resume", directory, "--no_progress"]
+    return [sys.executable, ROOT / "train.py", "--env", task.env, "--algo", algo, "--seeds", str(SEEDS),
+            "--num_envs", "16", "--total_steps", str(task.total_steps), "--buffer_size", str(task.total_steps),
+            "--eval_every", str(task.eval_every), "--out", directory, "--overwrite", "--no_progress"]
+
+
+def state(directory: Path) -> str:
+    """``done``, ``running`` (another live process writes it), ``resumable``, ``started`` (metrics,
+    no resume state: it restarts) or ``new``."""
+    if (directory / "summary.json").exists():
+        return "done"
+    try:
+        run_io.check_not_locked(directory, "")
+    except ConfigError:
+        return "running"
+    if (directory / run_io.RESUME_FILE).exists():
+        return "resumable"
+    return "started" if any(directory.glob("seed*/metrics.csv")) else "new"
+
+
+def progress(directory: Path) -> Optional[dict]:
+    """A batch's progress from its seeds' metrics.csv, or None before its first evaluation row.
+
+    Keys: ``seeds`` (with rows), ``transitions`` (of the least advanced seed), ``last`` and
+    ``average`` (mean, std over seeds of the last common evaluation and of the evaluations
+    averaged up to it), ``rate`` (mean transitions per training second per seed).
+    """
+    runs = [run_io.read_metrics_csv(p) for p in sorted(directory.glob("seed*/metrics.csv"))]
+    runs = [rows for rows in runs if rows]
+    if not runs:
+        return None
+    steps = min(rows[-1]["env_steps"] for rows in runs)
+    upto = [[r for r in rows if r["env_steps"] <= steps] for rows in runs]
+    last = [rows[-1]["eval_return"] for rows in upto]
+    average = [np.mean([r["eval_return"] for r in rows]) for rows in upto]
+    rate = [rows[-1]["env_steps"] / rows[-1]["train_seconds"] for rows in runs if rows[-1]["train_seconds"] > 0]
+    return {"seeds": len(runs), "transitions": int(steps), "last": (float(np.mean(last)), float(np.std(last))),
+            "average": (float(np.mean(average)), float(np.std(average))),
+            "rate": float(np.mean(rate)) if rate else float("nan")}
+
+
+def status_table(tasks, out: Path) -> str:
+    """One Markdown row per batch of ``tasks``: state, transitions per seed, returns so far, rate."""
+    lines = ["| batch | state | seeds | transitions per seed | last eval return | average so far | "
+             "transitions/s per seed |", "|---|---|---|---|---|---|---|"]
+    for task in tasks:
+        for algo in ALGOS:
+            d = run_dir(task, algo, out)
+            p = progress(d)
+            if p is None:
+                lines.append(f"| {d.name} | {state(d)} | 0 | 0 of {task.total_steps:,} | - | - | - |")
+                continue
+            lines.append(f"| {d.name} | {state(d)} | {p['seeds']} | {p['transitions']:,} of {task.total_steps:,} | "
+                         f"{p['last'][0]:.1f} +- {p['last'][1]:.1f} | {p['average'][0]:.1f} +- {p['average'][1]:.1f} | "
+                         f"{p['rate']:.1f} |")
+    return "\n".join(lines)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", nargs="+", metavar="TASK", choices=[t.name for t in TASKS],
+                   help="these tasks only (default: all, in the campaign's order)")
+    p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS))
+    p.add_argument("--cores", type=int, default=len(usable_cores()), help="batches at a time, one per core")
+    p.add_argument("--nice", type=int, default=19)
+    p.add_argument("--out", default=str(ROOT / "results" / "runs"))
+    p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
+    p.add_argument("--status", action="store_true", help="print each batch's progress and exit")
+    args = p.parse_args()
+    tasks = [t for t in TASKS if args.only is None or t.name in args.only]
+    out = Path(args.out)
+    if args.status:
+        print(status_table(tasks, out))
+        return
+    jobs = []
+    for task in tasks:
+        for algo in args.algos:
+            d = run_dir(task, algo, out)
+            if state(d) in ("done", "running"):
+                print(f"{d.name}: {state(d)}, skipped", flush=True)
+                continue
+            jobs.append((batch_command(task, algo, d), Path(args.logs) / f"{d.name}.log"))
+    codes = launch_all(jobs, usable_cores()[:args.cores], args.nice)
+    print(status_table(tasks, out))
+    sys.exit(1 if any(codes.values()) else 0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""Runs a queue of train.py processes, one pinned to each core at a time, at low priority.
+
+Two single-threaded programs pinned one per core train at nearly twice the rate
+of one program over both cores (docs/performance.md), so long batches of
+independent runs go through this queue: each job gets the next free core, with
+XLA's CPU backend single-threaded and the process (every thread it starts
+inherits it) at ``nice``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def usable_cores() -> list:
+    """The CPU cores this process may run on."""
+    return sorted(os.sched_getaffinity(0))
+
+
+def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) -> dict:
+    """Runs ``(command, log path)`` jobs, one per core of ``cores`` at a time, each pinned to its core.
+
+    Output of each job is appended to its log. Returns ``{log path: exit code}``; a failed job
+    is reported on one line and the queue goes on.
+    """
+    jobs, free, running, codes = list(jobs), list(cores), {}, {}
+    env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
+    while jobs or running:
+        while jobs and free:
+            core = free.pop(0)
+            command, log = jobs.pop(0)
+            print(f"core {core}: {' '.join(str(c) for c in command[1:])}", flush=True)
+            Path(log).parent.mkdir(parents=True, exist_ok=True)
+            with open(log, "a") as out:
+                proc = subprocess.Popen(["taskset", "-c", str(core), "nice", "-n", str(nice), *map(str, command)],
+                                        stdout=out, stderr=subprocess.STDOUT, env=env)
+            running[core] = (proc, log)
+        time.sleep(poll_seconds)
+        for core, (proc, log) in list(running.items()):
+            if proc.poll() is not None:
+                if proc.returncode != 0:
+                    print(f"core {core}: exit {proc.returncode}; see {log}", flush=True)
+                codes[str(log)] = proc.returncode
+                del running[core]
+                free.append(core)
+    return codes

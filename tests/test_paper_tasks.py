@@ -1,0 +1,80 @@
+"""The campaign queue's pieces: batch commands parse to the paper's protocol, a batch's state and
+progress are read right from its files, and the pinned launcher runs every job and reports failures."""
+
+import importlib.util
+import os
+import socket
+import sys
+from pathlib import Path
+
+from stac_brax import run_io
+from stac_brax.cli import build_parser
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+paper_tasks = _load("paper_tasks")
+pinned = _load("pinned")
+
+
+def _write_seed(directory, seed, returns, steps_per_eval=1000, seconds_per_eval=100.0):
+    rows = [{"env_steps": (i + 1) * steps_per_eval, "eval_return": r, "train_seconds": (i + 1) * seconds_per_eval}
+            for i, r in enumerate(returns)]
+    (directory / f"seed{seed}").mkdir(parents=True, exist_ok=True)
+    run_io.write_metrics_csv(directory / f"seed{seed}" / "metrics.csv", rows)
+
+
+def test_batch_commands_parse_to_five_seeds_at_the_task_budget(tmp_path):
+    names = [t.name for t in paper_tasks.TASKS]
+    assert names[:2] == ["hopper", "walker2d"] and len(set(names)) == len(names)
+    for task in paper_tasks.TASKS:
+        for algo in paper_tasks.ALGOS:
+            d = paper_tasks.run_dir(task, algo, tmp_path)
+            args = build_parser().parse_args([str(c) for c in paper_tasks.batch_command(task, algo, d)[2:]])
+            assert (args.env, args.algo, args.seeds, args.num_envs) == (task.env, algo, 5, 16)
+            assert args.total_steps == args.buffer_size == task.total_steps
+            assert args.out == str(d) and d.name == f"{task.name}-{algo}-{task.total_steps // 1000}k"
+    d = paper_tasks.run_dir(paper_tasks.TASKS[1], "sac", tmp_path)
+    d.mkdir()
+    (d / run_io.RESUME_FILE).write_bytes(b"")
+    assert [str(c) for c in paper_tasks.batch_command(paper_tasks.TASKS[1], "sac", d)[2:]] == [
+        "--resume", str(d), "--no_progress"]
+
+
+def test_state_and_progress_read_the_batch_files(tmp_path):
+    d = tmp_path / "walker2d-stac-300k"
+    assert paper_tasks.state(d) == "new" and paper_tasks.progress(d) is None
+    _write_seed(d, 0, [10, 20, 30])
+    _write_seed(d, 1, [30, 40])  # the least advanced seed sets the common evaluation
+    assert paper_tasks.state(d) == "started"
+    p = paper_tasks.progress(d)
+    assert p["seeds"] == 2 and p["transitions"] == 2000
+    assert p["last"] == (30.0, 10.0) and p["average"] == (25.0, 10.0)
+    assert p["rate"] == 10.0
+    (d / run_io.RESUME_FILE).write_bytes(b"")
+    assert paper_tasks.state(d) == "resumable"
+    # a live process other than this one (this process's parent) writes it
+    (d / run_io.LOCK_FILE).write_text(f"{os.getppid()}@{socket.gethostname()}\n")
+    assert paper_tasks.state(d) == "running"
+    (d / run_io.LOCK_FILE).unlink()
+    (d / "summary.json").write_text("{}")
+    assert paper_tasks.state(d) == "done"
+    table = paper_tasks.status_table(paper_tasks.TASKS[1:2], tmp_path)
+    assert "| walker2d-stac-300k | done | 2 | 2,000 of 300,000 | 30.0 +- 10.0 | 25.0 +- 10.0 | 10.0 |" in table
+    assert "| walker2d-sac-300k | new | 0 |" in table
+
+
+def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
+    jobs = [([sys.executable, "-c", f"import os, sys; print(os.environ['XLA_FLAGS']); sys.exit({code})"],
+             tmp_path / f"job{i}.log") for i, code in enumerate([0, 3, 0])]
+    codes = pinned.launch_all(jobs, pinned.usable_cores()[:1], nice=5, poll_seconds=0.05)
+    assert codes == {str(tmp_path / "job0.log"): 0, str(tmp_path / "job1.log"): 3, str(tmp_path / "job2.log"): 0}
+    assert (tmp_path / "job2.log").read_text().strip() == pinned.SINGLE_THREAD
