@@ -207,11 +207,27 @@ def check_not_locked(run_dir: Path, flag: str) -> None:
 def lock(run_dir: Path) -> None:
     """Marks ``run_dir`` as written by this process (a lock of a dead process is taken over, saying so;
     a live one's is refused)."""
+    text = f"{os.getpid()}@{socket.gethostname()}\n"
+    path = Path(run_dir) / LOCK_FILE
+    # Exclusive creation: of two processes starting on one directory at once, one creates
+    # the lock and the other finds the winner's live lock below.
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+    except FileExistsError:
+        pass
+    else:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        return
+    for _ in range(20):  # a lock just created may not hold its pid yet
+        if _lock_owner(run_dir) is not None:
+            break
+        time.sleep(0.05)
     check_not_locked(run_dir, "writing")
     owner = _lock_owner(run_dir)
     if owner is not None and owner[0] != os.getpid():
         print(f"{run_dir}: taking over the lock of process {owner[0]}, which is gone", flush=True)
-    atomic_write_text(Path(run_dir) / LOCK_FILE, f"{os.getpid()}@{socket.gethostname()}\n")
+    atomic_write_text(path, text)
 
 
 def unlock(run_dir: Path) -> None:

@@ -194,6 +194,29 @@ def test_a_directory_a_live_process_writes_is_refused_and_a_dead_ones_lock_taken
     assert not (run_copy / run_io.LOCK_FILE).exists()
 
 
+def test_the_lock_is_created_exclusively_and_a_lock_being_written_is_waited_for(tmp_path):
+    """Of two processes starting on one directory, the second finds the first's lock even when it
+    looks in the moment between the lock's creation and its pid being written."""
+    import socket
+    import threading
+
+    run_io.lock(tmp_path)  # no lock yet: created exclusively
+    assert (tmp_path / run_io.LOCK_FILE).read_text() == f"{os.getpid()}@{socket.gethostname()}\n"
+    run_io.unlock(tmp_path)
+    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / run_io.LOCK_FILE).write_text("")  # created, pid not yet written
+        writer = threading.Timer(0.3, lambda: (tmp_path / run_io.LOCK_FILE).write_text(
+            f"{owner.pid}@{socket.gethostname()}\n"))
+        writer.start()
+        with pytest.raises(ConfigError, match=f"still being written by process {owner.pid}"):
+            run_io.lock(tmp_path)
+        writer.join()
+    finally:
+        owner.kill()
+        owner.wait()
+
+
 def test_resume_state_is_keyed_by_field_names(tmp_path):
     """A state that gained, lost or reshaped a field is refused naming it; old numbered files still load."""
     import flax.serialization
