@@ -3,6 +3,7 @@
     python benchmarks/paper_tasks.py              # train every batch not yet done, one per core
     python benchmarks/paper_tasks.py --status     # each batch's progress, as a Markdown table
     python benchmarks/paper_tasks.py --only walker2d halfcheetah
+    python benchmarks/paper_tasks.py --study beta  # --beta auto and beta 0 beside Table 5's beta
 
 Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
 program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
@@ -15,6 +16,12 @@ skipped; one with a resume state continues with ``--resume``; one that another
 live process is writing is skipped. Stop the command at any time (its batches
 keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
 again to continue.
+
+``--study beta`` runs the adaptive-pessimism batches instead: STAC with
+``--beta auto`` and with ``--beta 0`` on hopper, halfcheetah and
+InvertedDoublePendulum-v4 (``<task>-stac-beta_auto-<budget>k``,
+``<task>-stac-beta0-<budget>k``), to set beside the campaign's STAC batch,
+which has Table 5's beta.
 
 ``--status`` reads only metrics.csv: per batch, the transitions of the least
 advanced seed, the mean +- std over seeds of the last evaluation every seed
@@ -70,18 +77,36 @@ TASKS = (
 )
 
 
-def run_dir(task: Task, algo: str, out: Path) -> Path:
-    """Where a task's batch lives: ``<out>/<task>-<algo>-<budget>k``."""
-    return Path(out) / f"{task.name}-{algo}-{task.total_steps // 1000}k"
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """One ``--seeds 5`` batch: a task, an algorithm, and the flags it adds to the task's preset."""
+
+    task: Task
+    algo: str
+    flags: tuple = ()
+    tag: str = ""  # names the flags in the directory name
+
+    def run_dir(self, out: Path) -> Path:
+        """Where the batch lives: ``<out>/<task>-<algo>[-<tag>]-<budget>k``."""
+        tag = f"-{self.tag}" if self.tag else ""
+        return Path(out) / f"{self.task.name}-{self.algo}{tag}-{self.task.total_steps // 1000}k"
+
+    def command(self, directory: Path) -> list:
+        """The train.py command of the batch, or its resume if it left a resume state."""
+        if (directory / run_io.RESUME_FILE).exists():
+            return [sys.executable, ROOT / "train.py", "--resume", directory, "--no_progress"]
+        task = self.task
+        return [sys.executable, ROOT / "train.py", "--env", task.env, "--algo", self.algo, *self.flags,
+                "--seeds", str(SEEDS), "--num_envs", "16", "--total_steps", str(task.total_steps),
+                "--buffer_size", str(task.total_steps), "--eval_every", str(task.eval_every),
+                "--out", directory, "--overwrite", "--no_progress"]
 
 
-def batch_command(task: Task, algo: str, directory: Path) -> list:
-    """The train.py command of one batch, or its resume if it left a resume state."""
-    if (directory / run_io.RESUME_FILE).exists():
-        return [sys.executable, ROOT / "train.py", "--resume", directory, "--no_progress"]
-    return [sys.executable, ROOT / "train.py", "--env", task.env, "--algo", algo, "--seeds", str(SEEDS),
-            "--num_envs", "16", "--total_steps", str(task.total_steps), "--buffer_size", str(task.total_steps),
-            "--eval_every", str(task.eval_every), "--out", directory, "--overwrite", "--no_progress"]
+CAMPAIGN = tuple(Batch(task, algo) for task in TASKS for algo in ALGOS)
+BETA_STUDY = tuple(Batch(task, "stac", flags, tag)
+                   for task in TASKS if task.name in ("hopper", "halfcheetah", "InvertedDoublePendulum-v4")
+                   for flags, tag in ((("--beta", "auto"), "beta_auto"), (("--beta", "0"), "beta0")))
+STUDIES = {"campaign": CAMPAIGN, "beta": BETA_STUDY}
 
 
 def state(directory: Path) -> str:
@@ -119,20 +144,19 @@ def progress(directory: Path) -> Optional[dict]:
             "rate": float(np.mean(rate)) if rate else float("nan")}
 
 
-def status_table(tasks, out: Path) -> str:
-    """One Markdown row per batch of ``tasks``: state, transitions per seed, returns so far, rate."""
+def status_table(batches, out: Path) -> str:
+    """One Markdown row per batch: state, transitions per seed, returns so far, rate."""
     lines = ["| batch | state | seeds | transitions per seed | last eval return | average so far | "
              "transitions/s per seed |", "|---|---|---|---|---|---|---|"]
-    for task in tasks:
-        for algo in ALGOS:
-            d = run_dir(task, algo, out)
-            p = progress(d)
-            if p is None:
-                lines.append(f"| {d.name} | {state(d)} | 0 | 0 of {task.total_steps:,} | - | - | - |")
-                continue
-            lines.append(f"| {d.name} | {state(d)} | {p['seeds']} | {p['transitions']:,} of {task.total_steps:,} | "
-                         f"{p['last'][0]:.1f} +- {p['last'][1]:.1f} | {p['average'][0]:.1f} +- {p['average'][1]:.1f} | "
-                         f"{p['rate']:.1f} |")
+    for batch in batches:
+        d, budget = batch.run_dir(out), batch.task.total_steps
+        p = progress(d)
+        if p is None:
+            lines.append(f"| {d.name} | {state(d)} | 0 | 0 of {budget:,} | - | - | - |")
+            continue
+        lines.append(f"| {d.name} | {state(d)} | {p['seeds']} | {p['transitions']:,} of {budget:,} | "
+                     f"{p['last'][0]:.1f} +- {p['last'][1]:.1f} | {p['average'][0]:.1f} +- {p['average'][1]:.1f} | "
+                     f"{p['rate']:.1f} |")
     return "\n".join(lines)
 
 
@@ -141,27 +165,29 @@ def main():
     p.add_argument("--only", nargs="+", metavar="TASK", choices=[t.name for t in TASKS],
                    help="these tasks only (default: all, in the campaign's order)")
     p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS))
+    p.add_argument("--study", choices=list(STUDIES), default="campaign",
+                   help="which batches: the paper's STAC and SAC (campaign) or the adaptive-beta study (beta)")
     p.add_argument("--cores", type=int, default=len(usable_cores()), help="batches at a time, one per core")
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "runs"))
     p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
     p.add_argument("--status", action="store_true", help="print each batch's progress and exit")
     args = p.parse_args()
-    tasks = [t for t in TASKS if args.only is None or t.name in args.only]
+    batches = [b for b in STUDIES[args.study]
+               if (args.only is None or b.task.name in args.only) and b.algo in args.algos]
     out = Path(args.out)
     if args.status:
-        print(status_table(tasks, out))
+        print(status_table(batches, out))
         return
     jobs = []
-    for task in tasks:
-        for algo in args.algos:
-            d = run_dir(task, algo, out)
-            if state(d) in ("done", "running"):
-                print(f"{d.name}: {state(d)}, skipped", flush=True)
-                continue
-            jobs.append((batch_command(task, algo, d), Path(args.logs) / f"{d.name}.log"))
+    for batch in batches:
+        d = batch.run_dir(out)
+        if state(d) in ("done", "running"):
+            print(f"{d.name}: {state(d)}, skipped", flush=True)
+            continue
+        jobs.append((batch.command(d), Path(args.logs) / f"{d.name}.log"))
     codes = launch_all(jobs, usable_cores()[:args.cores], args.nice)
-    print(status_table(tasks, out))
+    print(status_table(batches, out))
     sys.exit(1 if any(codes.values()) else 0)
 
 

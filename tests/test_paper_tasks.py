@@ -33,20 +33,30 @@ def _write_seed(directory, seed, returns, steps_per_eval=1000, seconds_per_eval=
 
 
 def test_batch_commands_parse_to_five_seeds_at_the_task_budget(tmp_path):
+    import dataclasses
+
+    from stac_brax.config import Config, validate
+
     names = [t.name for t in paper_tasks.TASKS]
     assert names[:2] == ["hopper", "walker2d"] and len(set(names)) == len(names)
-    for task in paper_tasks.TASKS:
-        for algo in paper_tasks.ALGOS:
-            d = paper_tasks.run_dir(task, algo, tmp_path)
-            args = build_parser().parse_args([str(c) for c in paper_tasks.batch_command(task, algo, d)[2:]])
-            assert (args.env, args.algo, args.seeds, args.num_envs) == (task.env, algo, 5, 16)
-            assert args.total_steps == args.buffer_size == task.total_steps
-            assert args.out == str(d) and d.name == f"{task.name}-{algo}-{task.total_steps // 1000}k"
-    d = paper_tasks.run_dir(paper_tasks.TASKS[1], "sac", tmp_path)
+    for batch in paper_tasks.CAMPAIGN + paper_tasks.BETA_STUDY:
+        d, task = batch.run_dir(tmp_path), batch.task
+        args = build_parser().parse_args([str(c) for c in batch.command(d)[2:]])
+        assert (args.env, args.algo, args.seeds, args.num_envs) == (task.env, batch.algo, 5, 16)
+        assert args.total_steps == args.buffer_size == task.total_steps
+        assert args.out == str(d)
+        fields = {f.name for f in dataclasses.fields(Config)}
+        given = {k: v for k, v in vars(args).items() if k in fields}
+        given["sweep"] = tuple(given["sweep"] or ())  # as train.py builds it
+        validate(Config(**given).resolved(action_size=6))
+    dirs = {b.run_dir(tmp_path).name for b in paper_tasks.CAMPAIGN + paper_tasks.BETA_STUDY}
+    assert len(dirs) == 18 and "walker2d-stac-300k" in dirs and "hopper-stac-beta_auto-300k" in dirs
+    assert {b.algo for b in paper_tasks.BETA_STUDY} == {"stac"}
+    walker = paper_tasks.CAMPAIGN[3]
+    d = walker.run_dir(tmp_path)
     d.mkdir()
     (d / run_io.RESUME_FILE).write_bytes(b"")
-    assert [str(c) for c in paper_tasks.batch_command(paper_tasks.TASKS[1], "sac", d)[2:]] == [
-        "--resume", str(d), "--no_progress"]
+    assert [str(c) for c in walker.command(d)[2:]] == ["--resume", str(d), "--no_progress"]
 
 
 def test_state_and_progress_read_the_batch_files(tmp_path):
@@ -67,7 +77,7 @@ def test_state_and_progress_read_the_batch_files(tmp_path):
     (d / run_io.LOCK_FILE).unlink()
     (d / "summary.json").write_text("{}")
     assert paper_tasks.state(d) == "done"
-    table = paper_tasks.status_table(paper_tasks.TASKS[1:2], tmp_path)
+    table = paper_tasks.status_table(paper_tasks.CAMPAIGN[2:4], tmp_path)
     assert "| walker2d-stac-300k | done | 2 | 2,000 of 300,000 | 30.0 +- 10.0 | 25.0 +- 10.0 | 10.0 |" in table
     assert "| walker2d-sac-300k | new | 0 |" in table
 
