@@ -182,8 +182,9 @@ def main():
     jobs = []
     for batch in batches:
         d = batch.run_dir(out)
-        if state(d) in ("done", "running"):
-            print(f"{d.name}: {state(d)}, skipped", flush=True)
+        now = state(d)
+        if now in ("done", "running"):
+            print(f"{d.name}: {now}, skipped", flush=True)
             continue
         jobs.append((batch.command(d), Path(args.logs) / f"{d.name}.log"))
     codes = launch_all(jobs, usable_cores()[:args.cores], args.nice)

@@ -14,12 +14,9 @@ import subprocess
 import time
 from pathlib import Path
 
-SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+from stac_brax.workers import usable_cores, xla_flags_for
 
-
-def usable_cores() -> list:
-    """The CPU cores this process may run on."""
-    return sorted(os.sched_getaffinity(0))
+SINGLE_THREAD = xla_flags_for(1)  # the flags train.py --workers gives a one-core worker
 
 
 def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) -> dict:
