@@ -223,11 +223,56 @@ def lock(run_dir: Path) -> None:
         if _lock_owner(run_dir) is not None:
             break
         time.sleep(0.05)
+    stale = _read_text(path)  # read before the check: what the check finds dead is at most this old
     check_not_locked(run_dir, "writing")
     owner = _lock_owner(run_dir)
-    if owner is not None and owner[0] != os.getpid():
+    if owner is not None and owner[0] == os.getpid():
+        atomic_write_text(path, text)
+        return
+    if not _take_over(path, stale, text):
+        raise ConfigError(f"writing {run_dir}: another process took over its lock at the same moment")
+    if owner is not None:
         print(f"{run_dir}: taking over the lock of process {owner[0]}, which is gone", flush=True)
-    atomic_write_text(path, text)
+
+
+def _read_text(path: Path) -> Optional[str]:
+    try:
+        return path.read_text()
+    except OSError:
+        return None
+
+
+def _take_over(path: Path, stale: Optional[str], text: str) -> bool:
+    """Replaces the lock at ``path``, found holding ``stale`` (a gone process's pid, or
+    unreadable), with ``text``; False if another process took it over first.
+
+    Renaming is atomic, so of two processes taking over one lock, one moves the
+    stale lock aside; the other finds no lock, or moves the winner's aside, sees
+    that it is not the stale one, and puts it back.
+    """
+    aside = path.with_name(f"{path.name}.{os.getpid()}")
+    try:
+        os.rename(path, aside)
+    except FileNotFoundError:
+        if stale is not None:
+            return False  # the other process moved it first
+    else:
+        moved = _read_text(aside)
+        if moved != stale:
+            try:
+                os.link(aside, path)  # back, unless a third process has created one meanwhile
+            except OSError:
+                pass
+            aside.unlink(missing_ok=True)
+            return False
+        aside.unlink(missing_ok=True)
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    return True
 
 
 def unlock(run_dir: Path) -> None:

@@ -217,6 +217,39 @@ def test_the_lock_is_created_exclusively_and_a_lock_being_written_is_waited_for(
         owner.wait()
 
 
+def test_of_two_processes_taking_over_a_gone_process_lock_only_one_gets_it(tmp_path, monkeypatch):
+    """Another process that takes over a dead owner's lock between our check and our takeover
+    keeps it: we refuse, and its lock is left in place; a lock still holding the dead owner is ours."""
+    import socket
+
+    host = socket.gethostname()
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    winner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    path = tmp_path / run_io.LOCK_FILE
+    check = run_io.check_not_locked
+
+    def check_then_lose_the_race(run_dir, flag):
+        check(run_dir, flag)  # the owner is gone: passes
+        path.write_text(f"{winner.pid}@{host}\n")  # the other process takes over first
+
+    try:
+        path.write_text(f"{gone.pid}@{host}\n")
+        monkeypatch.setattr(run_io, "check_not_locked", check_then_lose_the_race)
+        with pytest.raises(ConfigError, match="another process took over its lock at the same moment"):
+            run_io.lock(tmp_path)
+        assert path.read_text() == f"{winner.pid}@{host}\n"
+        assert sorted(p.name for p in tmp_path.iterdir()) == [run_io.LOCK_FILE]  # nothing left aside
+        monkeypatch.setattr(run_io, "check_not_locked", check)
+        path.write_text(f"{gone.pid}@{host}\n")
+        run_io.lock(tmp_path)
+        assert path.read_text() == f"{os.getpid()}@{host}\n"
+        run_io.unlock(tmp_path)
+    finally:
+        winner.kill()
+        winner.wait()
+
+
 def test_resume_state_is_keyed_by_field_names(tmp_path):
     """A state that gained, lost or reshaped a field is refused naming it; old numbered files still load."""
     import flax.serialization
