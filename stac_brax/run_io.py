@@ -174,10 +174,10 @@ LOCK_FILE = "lock"  # "<pid>@<host>" of the process writing the run directory
 
 def _lock_owner(run_dir: Path) -> Optional[tuple]:
     """``(pid, host)`` written in ``run_dir``'s lock, or None."""
+    pid, _, host = (_read_text(Path(run_dir) / LOCK_FILE) or "").strip().partition("@")
     try:
-        pid, _, host = (Path(run_dir) / LOCK_FILE).read_text().strip().partition("@")
         return int(pid), host
-    except (OSError, ValueError):
+    except ValueError:
         return None
 
 
@@ -211,13 +211,7 @@ def lock(run_dir: Path) -> None:
     path = Path(run_dir) / LOCK_FILE
     # Exclusive creation: of two processes starting on one directory at once, one creates
     # the lock and the other finds the winner's live lock below.
-    try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
-    except FileExistsError:
-        pass
-    else:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+    if _create_exclusively(path, text):
         return
     for _ in range(20):  # a lock just created may not hold its pid yet
         if _lock_owner(run_dir) is not None:
@@ -266,6 +260,11 @@ def _take_over(path: Path, stale: Optional[str], text: str) -> bool:
             aside.unlink(missing_ok=True)
             return False
         aside.unlink(missing_ok=True)
+    return _create_exclusively(path, text)
+
+
+def _create_exclusively(path: Path, text: str) -> bool:
+    """Creates ``path`` holding ``text``; False if it exists."""
     try:
         fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
     except FileExistsError:
