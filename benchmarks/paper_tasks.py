@@ -45,7 +45,7 @@ from typing import Optional
 
 import numpy as np
 
-from benchmarks.pinned import launch_all, usable_cores
+from benchmarks.pinned import launch_all, trainer_import_error, usable_cores
 from stac_brax import run_io
 from stac_brax.config import ConfigError
 
@@ -187,6 +187,8 @@ def main():
             print(f"{d.name}: {now}, skipped", flush=True)
             continue
         jobs.append((batch.command(d), Path(args.logs) / f"{d.name}.log"))
+    if jobs and (why := trainer_import_error(ROOT)):
+        raise SystemExit(why)
     codes = launch_all(jobs, usable_cores()[:args.cores], args.nice)
     print(status_table(batches, out))
     sys.exit(1 if any(codes.values()) else 0)

@@ -11,12 +11,30 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 from stac_brax.workers import usable_cores, xla_flags_for
 
 SINGLE_THREAD = xla_flags_for(1)  # the flags train.py --workers gives a one-core worker
+
+
+def trainer_import_error(root: Path) -> Optional[str]:
+    """Why train.py, started from ``root``, cannot import the trainer, or None when it can.
+
+    train.py finds stac_brax in its own folder but stac_brax.envs through the installed
+    package, so an editable install that points at another checkout breaks every job of a
+    queue at its first import; this finds that in seconds, before any job starts.
+    """
+    check = subprocess.run([sys.executable, "-c", "import stac_brax.runner"], cwd=root,
+                           capture_output=True, text=True)
+    if check.returncode == 0:
+        return None
+    lines = check.stderr.strip().splitlines()
+    return (f"train.py cannot import the trainer from {root}: {lines[-1] if lines else 'exit ' + str(check.returncode)}"
+            f"; `pip install -e {root}` installs this checkout")
 
 
 def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) -> dict:

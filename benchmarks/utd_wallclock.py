@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.pinned import launch_all, usable_cores
+from benchmarks.pinned import launch_all, trainer_import_error, usable_cores
 from stac_brax import run_io
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -138,6 +138,8 @@ def main():
                     continue
                 d.parent.mkdir(parents=True, exist_ok=True)
                 jobs.append((run_command(args.env, n, u, seed, args.updates, args.evals, d, args.start_steps), d.parent / f"seed{seed}.log"))
+        if jobs and (why := trainer_import_error(ROOT)):
+            raise SystemExit(why)
         launch_all(jobs, usable_cores()[:args.cores], args.nice)
     runs = {name: [run_io.read_metrics_csv(d / "metrics.csv") for d in seed_dirs if (d / "metrics.csv").exists()]
             for name, seed_dirs in dirs.items()}

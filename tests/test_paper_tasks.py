@@ -88,3 +88,15 @@ def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
     codes = pinned.launch_all(jobs, pinned.usable_cores()[:1], nice=5, poll_seconds=0.05)
     assert codes == {str(tmp_path / "job0.log"): 0, str(tmp_path / "job1.log"): 3, str(tmp_path / "job2.log"): 0}
     assert (tmp_path / "job2.log").read_text().strip() == pinned.SINGLE_THREAD
+
+
+def test_the_import_check_finds_a_checkout_whose_trainer_does_not_import(tmp_path):
+    assert pinned.trainer_import_error(paper_tasks.ROOT) is None
+    # What an install pointing at a removed checkout gives: train.py's own stac_brax is
+    # found, but a subpackage it imports from the install is not.
+    (tmp_path / "stac_brax").mkdir()
+    (tmp_path / "stac_brax" / "__init__.py").write_text("")
+    (tmp_path / "stac_brax" / "runner.py").write_text("from stac_brax import not_installed_here\n")
+    why = pinned.trainer_import_error(tmp_path)
+    assert why.startswith(f"train.py cannot import the trainer from {tmp_path}: ImportError")
+    assert "not_installed_here" in why and f"pip install -e {tmp_path}" in why
