@@ -93,7 +93,7 @@ class Batch:
 
     def command(self, directory: Path) -> list:
         """The train.py command of the batch, or its resume if it left a resume state."""
-        if (directory / run_io.RESUME_FILE).exists():
+        if run_io.existing_resume_path(directory / run_io.RESUME_FILE):
             return [sys.executable, ROOT / "train.py", "--resume", directory, "--no_progress"]
         task = self.task
         return [sys.executable, ROOT / "train.py", "--env", task.env, "--algo", self.algo, *self.flags,
@@ -118,7 +118,7 @@ def state(directory: Path) -> str:
         run_io.check_not_locked(directory, "")
     except ConfigError:
         return "running"
-    if (directory / run_io.RESUME_FILE).exists():
+    if run_io.existing_resume_path(directory / run_io.RESUME_FILE):
         return "resumable"
     return "started" if any(directory.glob("seed*/metrics.csv")) else "new"
 

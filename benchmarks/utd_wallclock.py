@@ -53,7 +53,7 @@ def config_name(num_envs: int, utd: Fraction) -> str:
 def run_command(env: str, num_envs: int, utd: Fraction, seed: int, updates: int, evals: int, run_dir: Path,
                 start_steps: int = 10_000) -> list:
     """The train.py command line of one run (or its resume, if it left a checkpoint)."""
-    if (run_dir / run_io.RESUME_FILE).exists():
+    if run_io.existing_resume_path(run_dir / run_io.RESUME_FILE):
         return [sys.executable, str(ROOT / "train.py"), "--resume", str(run_dir), "--no_progress"]
     total = start_steps + int(updates / utd)
     return [sys.executable, str(ROOT / "train.py"), "--env", env, "--num_envs", str(num_envs),

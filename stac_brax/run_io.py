@@ -5,7 +5,7 @@ A run directory holds:
   metrics.csv     one row per evaluation (columns: METRIC_COLUMNS)
   summary.json    final return, throughput, time split, compile times
   checkpoint.msgpack  the final TrainState (flax serialization)
-  resume.msgpack  the whole loop state + progress, for --resume
+  resume.npz      the whole loop state + progress, for --resume (earlier versions: resume.msgpack)
   learning_curve.png  eval return (+- std over eval episodes) against transitions
 Every file is written to a temporary name and renamed, so a crash never
 leaves a half-written file behind.
@@ -20,6 +20,7 @@ import os
 import socket
 import tempfile
 import time
+import zipfile
 from pathlib import Path
 from typing import Optional
 
@@ -64,7 +65,7 @@ def check_resumable(run_dir: Path, check_lock: bool = True) -> None:
     if check_lock:
         check_not_locked(run_dir, "--resume")
     # A --workers batch keeps one resume file per worker (stac_brax.workers).
-    if not (run_dir / RESUME_FILE).is_file() and not any(run_dir.glob(f"worker*.{RESUME_FILE}")):
+    if existing_resume_path(run_dir / RESUME_FILE) is None and not has_worker_resume_files(run_dir):
         raise ConfigError(f"--resume {run_dir}: no checkpoint to resume from ({RESUME_FILE} missing)")
 
 
@@ -72,13 +73,13 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Writes ``data`` to ``path`` via a temporary file in the same directory and a rename."""
+def atomic_write(path: Path, write) -> None:
+    """Calls ``write(f)`` on a temporary file in ``path``'s directory, then renames it to ``path``."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes files private; run files are ordinary files
@@ -87,6 +88,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Writes ``data`` to ``path`` via a temporary file in the same directory and a rename."""
+    atomic_write(path, lambda f: f.write(data))
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -168,7 +174,7 @@ def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
 # keys) and the Python-side progress counters travel in ONE file, so a kill at
 # any moment leaves either the previous complete state or the new one.
 
-RESUME_FILE = "resume.msgpack"
+RESUME_FILE = "resume.npz"
 LOCK_FILE = "lock"  # "<pid>@<host>" of the process writing the run directory
 
 
@@ -299,34 +305,105 @@ def _named_leaves(tree) -> tuple:
 def save_run_state(path: Path, loop_state, progress: dict) -> None:
     """Writes ``loop_state`` (any pytree, typed PRNG keys included) and ``progress`` atomically.
 
-    Leaves are stored by their key paths in the pytree, so a state whose
+    The file is an uncompressed NumPy ``.npz`` (a zip of one ``.npy`` per leaf, plus
+    ``state.json`` with the leaves' key paths and ``progress``), streamed leaf by
+    leaf in 16 MiB pieces: saving needs no memory beyond the state itself, where
+    one msgpack blob needed two more copies of it (a 5-seed humanoid buffer is
+    4.6 GB). Leaves are stored by their key paths in the pytree, so a state whose
     structure has changed is refused naming the field; the structure itself
     comes back from the template given to :func:`load_run_state` (env states
-    hold dataclasses that flax's state-dict serialization does not know).
+    hold dataclasses that flax's state-dict serialization does not know). The
+    msgpack file an earlier version left beside ``path`` is removed once this one
+    is written.
     """
     names, leaves = _named_leaves(loop_state)
-    leaves = jax.device_get(leaves)
-    payload = {"names": names, "leaves": {n: np.asarray(x) for n, x in zip(names, leaves)}, "progress": progress}
-    atomic_write_bytes(path, flax.serialization.msgpack_serialize(payload))
+    header = json.dumps({"names": names, "progress": progress}, default=_json_scalar)
+
+    def write(f):
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+            z.writestr(STATE_MEMBER, header)
+            for i, leaf in enumerate(leaves):
+                with z.open(f"leaf{i}.npy", "w", force_zip64=True) as member:
+                    # np.asarray of a CPU array is a view, not a copy.
+                    np.lib.format.write_array(member, np.asarray(jax.device_get(leaf)), allow_pickle=False)
+
+    atomic_write(path, write)
+    legacy = legacy_resume_path(Path(path))
+    if legacy != Path(path):
+        legacy.unlink(missing_ok=True)
+
+
+STATE_MEMBER = "state.json"
+
+
+def _json_scalar(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+
+
+def legacy_resume_path(path: Path) -> Path:
+    """The msgpack file an earlier version wrote in place of ``path`` (``resume.npz`` ->
+    ``resume.msgpack``, ``worker0.resume.npz`` -> ``worker0.resume.msgpack``)."""
+    return path.with_suffix(".msgpack") if path.suffix == ".npz" else path
+
+
+def has_worker_resume_files(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds resume files of ``--workers`` (``worker<i>.resume.npz`` or an
+    earlier version's ``worker<i>.resume.msgpack``)."""
+    return any(Path(run_dir).glob(f"worker*.{Path(RESUME_FILE).stem}.*"))
+
+
+def existing_resume_path(path: Path) -> Optional[Path]:
+    """``path`` if it is a file, else the earlier version's file in its place if that is, else None."""
+    for candidate in (Path(path), legacy_resume_path(Path(path))):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _is_npz(path: Path) -> bool:
+    """Whether ``path`` starts as a zip file does (a msgpack state starts with a map header)."""
+    with open(path, "rb") as f:
+        return f.read(4) == b"PK\x03\x04"
 
 
 def read_run_state(path: Path) -> dict:
     """Reads and parses a file of :func:`save_run_state` (before anything is compiled).
 
-    Raises ConfigError if the file is truncated or corrupt. Files of earlier
-    versions, whose leaves are numbered instead of named, are read too.
+    Where ``path`` is missing, reads the msgpack file an earlier version wrote in
+    its place; files of earlier versions, whose leaves are numbered instead of
+    named, are read too. Raises ConfigError if the file is truncated or corrupt.
     """
-    path = Path(path)
+    path = existing_resume_path(path) or Path(path)
     try:
-        payload = flax.serialization.msgpack_restore(path.read_bytes())
-        stored = payload["leaves"]
-        names = list(payload["names"]) if "names" in payload else None
-        leaves = [stored[n] for n in names] if names is not None else [stored[str(i)] for i in range(len(stored))]
-        progress = dict(payload["progress"])
-    except Exception as err:  # msgpack, KeyError, ValueError: all mean "not a usable checkpoint"
+        if _is_npz(path):
+            with zipfile.ZipFile(path) as z:
+                header = json.loads(z.read(STATE_MEMBER))
+                names, progress = list(header["names"]), dict(header["progress"])
+                leaves = []
+                for i in range(len(names)):
+                    with z.open(f"leaf{i}.npy") as member:  # read in pieces into one array
+                        leaves.append(np.lib.format.read_array(member, allow_pickle=False))
+        else:
+            payload = flax.serialization.msgpack_restore(path.read_bytes())
+            stored = payload["leaves"]
+            names = list(payload["names"]) if "names" in payload else None
+            leaves = [stored[n] for n in names] if names is not None else [stored[str(i)] for i in range(len(stored))]
+            progress = dict(payload["progress"])
+    except Exception as err:  # zip, msgpack, KeyError, ValueError: all mean "not a usable checkpoint"
         raise ConfigError(f"checkpoint {path} is corrupt or truncated ({type(err).__name__}); "
                           "start a new run or restore the file") from None
     return {"leaves": leaves, "names": names, "progress": progress, "path": str(path)}
+
+
+def read_run_progress(path: Path) -> dict:
+    """The ``progress`` of a file of :func:`save_run_state`, without reading its leaves."""
+    path = existing_resume_path(path) or Path(path)
+    if _is_npz(path):
+        with zipfile.ZipFile(path) as z:
+            return dict(json.loads(z.read(STATE_MEMBER))["progress"])
+    return read_run_state(path)["progress"]
 
 
 def _mismatch(stored: list, expected: list) -> Optional[str]:
@@ -348,8 +425,10 @@ def _mismatch(stored: list, expected: list) -> Optional[str]:
 def restore_run_state(payload: dict, template):
     """``(loop_state, progress)`` from :func:`read_run_state`'s payload, shaped like ``template``.
 
-    Raises ConfigError, naming the first field, if the stored fields or shapes
-    do not fit the template.
+    Consumes the payload's leaves (each host copy is dropped once it is on the
+    device, so a resume holds one copy of the state at a time). Raises
+    ConfigError, naming the first field, if the stored fields or shapes do not
+    fit the template.
     """
     raw, where = payload["leaves"], f"checkpoint {payload['path']} does not match this run"
     template_leaves, treedef = jax.tree_util.tree_flatten(template)
@@ -366,12 +445,13 @@ def restore_run_state(payload: dict, template):
     elif len(raw) != len(expected) or any(np.shape(r) != e for r, e in zip(raw, expected)):
         raise ConfigError(f"{where}'s configuration")
 
-    def restore(t, r):
+    def restore(t, i):
+        r, raw[i] = raw[i], None
         if _is_key(t):
             return jax.random.wrap_key_data(np.asarray(r), impl=jax.random.key_impl(t))
         return jax.numpy.asarray(r, dtype=t.dtype)
 
-    state = jax.tree_util.tree_unflatten(treedef, [restore(t, r) for t, r in zip(template_leaves, raw)])
+    state = jax.tree_util.tree_unflatten(treedef, [restore(t, i) for i, t in enumerate(template_leaves)])
     return state, dict(payload["progress"])
 
 

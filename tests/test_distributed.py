@@ -286,7 +286,7 @@ def test_a_two_run_batch_is_split_over_two_devices(two_devices):
     assert out["summary_devices"] == 2
     summary = json.loads((batch_dir / "summary.json").read_text())
     assert summary["devices"] == 2 and summary["runs"] == 2
-    assert (batch_dir / "resume.msgpack").is_file()
+    assert (batch_dir / run_io.RESUME_FILE).is_file()
     for label in ("seed0", "seed1"):
         assert (batch_dir / label / "metrics.csv").is_file() and (batch_dir / label / "checkpoint.msgpack").is_file()
 
@@ -374,7 +374,7 @@ def test_two_processes_train_the_batch_and_only_process_0_writes(launched, hosts
     batch = tmp / "hosts" / "host0" / "batch"
     summary = json.loads((batch / "summary.json").read_text())
     assert summary["devices"] == 2 and summary["runs"] == 2 and summary["env_steps"] == 1500
-    assert (batch / "resume.msgpack").is_file()
+    assert (batch / run_io.RESUME_FILE).is_file()
     for label in ("seed0", "seed1"):
         assert (batch / label / "checkpoint.msgpack").is_file() and (batch / label / "metrics.csv").is_file()
     # Process 1 ran the same command in its own directory and wrote nothing there.

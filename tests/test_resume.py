@@ -268,7 +268,7 @@ def test_resume_state_is_keyed_by_field_names(tmp_path):
         beta: jax.Array
 
     state = Old(params={"w": jnp.arange(6.0).reshape(2, 3)}, key=jax.random.key(3))
-    path = tmp_path / "resume.msgpack"
+    path = tmp_path / run_io.RESUME_FILE
     run_io.save_run_state(path, state, {"env_steps": 40})
     restored, progress = run_io.load_run_state(path, state)
     np.testing.assert_array_equal(restored.params["w"], state.params["w"])
@@ -292,3 +292,63 @@ def test_resume_state_is_keyed_by_field_names(tmp_path):
     path.write_bytes(flax.serialization.msgpack_serialize(legacy))
     restored, _ = run_io.load_run_state(path, state)
     np.testing.assert_array_equal(restored.params["w"], state.params["w"])
+
+
+def test_an_earlier_versions_msgpack_state_is_resumed_then_replaced_by_the_npz(tmp_path):
+    import flax.serialization
+
+    state = {"buffer": np.arange(12.0, dtype=np.float32).reshape(4, 3), "ptr": np.int32(2)}
+    names, leaves = run_io._named_leaves(state)
+    legacy = tmp_path / "resume.msgpack"  # what batches trained before the npz format hold
+    legacy.write_bytes(flax.serialization.msgpack_serialize(
+        {"names": names, "leaves": dict(zip(names, leaves)), "progress": {"env_steps": 40, "diverged": {}}}))
+    path = tmp_path / run_io.RESUME_FILE
+    assert run_io.existing_resume_path(path) == legacy
+    (tmp_path / "config.json").write_text("{}")
+    run_io.check_resumable(tmp_path, check_lock=False)  # no resume.npz, yet resumable
+    restored, progress = run_io.load_run_state(path, state)
+    np.testing.assert_array_equal(restored["buffer"], state["buffer"])
+    assert progress == {"env_steps": 40, "diverged": {}} and run_io.read_run_progress(path) == progress
+
+    run_io.save_run_state(path, restored, {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": np.float64(1.5)})
+    assert not legacy.exists() and run_io.existing_resume_path(path) == path
+    with open(path, "rb") as f:
+        assert f.read(4) == b"PK\x03\x04"  # a zip of .npy members, which np.load reads too
+    assert sorted(np.load(path).files) == ["leaf0", "leaf1", "state.json"]
+    assert run_io.read_run_progress(path) == {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": 1.5}
+    restored, _ = run_io.load_run_state(path, state)
+    np.testing.assert_array_equal(restored["buffer"], state["buffer"])
+    assert int(restored["ptr"]) == 2
+
+
+MEMORY_PROBE = """
+import resource, sys
+import jax, jax.numpy as jnp
+from stac_brax import run_io
+
+def peak_mib():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+state = {"obs": jnp.ones((100_000, 376)), "next_obs": jnp.ones((100_000, 376)), "key": jax.random.key(0)}
+state_mib = 2 * 100_000 * 376 * 4 / 2**20
+jax.block_until_ready(state)
+before = peak_mib()
+run_io.save_run_state(sys.argv[1], state, {"env_steps": 1})
+saved = peak_mib()
+del state
+restored, _ = run_io.load_run_state(sys.argv[1], {"obs": jnp.zeros((100_000, 376)),
+                                                 "next_obs": jnp.zeros((100_000, 376)), "key": jax.random.key(1)})
+jax.block_until_ready(restored)
+print(state_mib, saved - before, peak_mib() - before)
+"""
+
+
+def test_saving_and_resuming_a_big_state_hold_one_copy_of_it(tmp_path):
+    # A 5-seed humanoid buffer is 4.6 GB: a save or a resume may not hold it twice.
+    out = subprocess.run([sys.executable, "-c", MEMORY_PROBE, str(tmp_path / run_io.RESUME_FILE)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    state_mib, save_extra, resume_extra = map(float, out.stdout.split())
+    # The state is ~287 MiB; the templates' zeros (2 x 143 MiB) come on top at resume.
+    assert save_extra < 0.25 * state_mib, (state_mib, save_extra)
+    assert resume_extra < 1.35 * state_mib, (state_mib, resume_extra)

@@ -65,7 +65,7 @@ def test_stac_learns_well_above_random(setup, first_run):
 def test_run_directory_contents(first_run):
     run_dir = first_run.run_dir
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.msgpack", "learning_curve.png",
-                 "resume.msgpack", "provenance.json"):
+                 run_io.RESUME_FILE, "provenance.json"):
         assert (run_dir / name).is_file(), name
     config = json.loads((run_dir / "config.json").read_text())
     assert config["env"] == "inverted_pendulum" and config["beta"] == 0.5

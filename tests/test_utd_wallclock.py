@@ -4,6 +4,7 @@ import importlib.util
 from fractions import Fraction
 from pathlib import Path
 
+from stac_brax import run_io
 from stac_brax.cli import build_parser
 
 REPO = Path(__file__).resolve().parents[1]
@@ -26,7 +27,7 @@ def test_commands_parse_and_give_every_config_the_same_updates(tmp_path):
         assert args.total_steps // args.eval_every == 10
         assert args.num_envs == num_envs and args.seed == 2
     (tmp_path / "run").mkdir()
-    (tmp_path / "run" / "resume.msgpack").write_bytes(b"")
+    (tmp_path / "run" / run_io.RESUME_FILE).write_bytes(b"")
     assert "--resume" in utd_wallclock.run_command("hopper", 16, Fraction(1), 0, 1000, 10, tmp_path / "run")
 
 
