@@ -40,7 +40,8 @@ clipped action itself).
 The JAX state and the host envs must advance together: a bridge state cannot be
 rewound (stepping an old state, or a state restored from a checkpoint, raises a
 ``RuntimeError`` in the callback, which JAX re-raises as a ``JaxRuntimeError``
-carrying its message) and one bridge runs one stream of episodes
+carrying its message; a resumed run therefore continues on the fresh envs its
+init reset, stac_brax.runner) and one bridge runs one stream of episodes
 per batch size. Every ``batch_reset`` builds a fresh pool of env objects for
 its batch shape (Box2D's BipedalWalker carries state across its own resets, so
 reused objects would make a run depend on what ran before), so training

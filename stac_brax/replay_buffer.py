@@ -112,6 +112,24 @@ def insert(buffer: ReplayBuffer, batch: Transition) -> ReplayBuffer:
     )
 
 
+def truncate_last_rows(buffer: ReplayBuffer, count: int) -> ReplayBuffer:
+    """Marks the ``count`` rows written last as truncated where they are not terminal.
+
+    For a run whose envs start new episodes mid-way (a resumed run on host envs):
+    the episodes in progress end there, and a reader of whole episodes
+    (:mod:`stac_brax.adaptive_beta`) bootstraps them at their last s' instead of
+    joining them to the next episode in the same env's rows. A buffer without
+    episode fields is returned as it is (its TD targets read ``terminated`` only).
+    """
+    data = buffer.data
+    if data.truncated is None:
+        return buffer
+    rows = (buffer.ptr - 1 - jnp.arange(count)) % buffer.capacity
+    cut = jnp.where(jnp.arange(count) < buffer.size, 1.0 - data.terminated[rows], data.truncated[rows])
+    truncated = data.truncated.at[rows].set(jnp.maximum(data.truncated[rows], cut))
+    return buffer.replace(data=data.replace(truncated=truncated))
+
+
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
     """Draws batch_size rows uniformly (with replacement) from the filled part.
 

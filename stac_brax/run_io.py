@@ -13,6 +13,7 @@ leaves a half-written file behind.
 
 from __future__ import annotations
 
+import collections.abc
 import csv
 import io
 import json
@@ -371,20 +372,21 @@ def _is_npz(path: Path) -> bool:
 def read_run_state(path: Path) -> dict:
     """Reads and parses a file of :func:`save_run_state` (before anything is compiled).
 
-    Where ``path`` is missing, reads the msgpack file an earlier version wrote in
-    its place; files of earlier versions, whose leaves are numbered instead of
-    named, are read too. Raises ConfigError if the file is truncated or corrupt.
+    Of a ``.npz`` only the names, progress and each leaf's shape are read here;
+    ``payload["leaves"]`` reads a leaf from the file when it is indexed, so that
+    :func:`restore_run_state` holds one leaf at a time on the host. Where
+    ``path`` is missing, reads the msgpack file an earlier version wrote in its
+    place (all at once); files of earlier versions, whose leaves are numbered
+    instead of named, are read too. Raises ConfigError if the file is truncated
+    or corrupt.
     """
     path = existing_resume_path(path) or Path(path)
     try:
         if _is_npz(path):
             with zipfile.ZipFile(path) as z:
                 header = json.loads(z.read(STATE_MEMBER))
-                names, progress = list(header["names"]), dict(header["progress"])
-                leaves = []
-                for i in range(len(names)):
-                    with z.open(f"leaf{i}.npy") as member:  # read in pieces into one array
-                        leaves.append(np.lib.format.read_array(member, allow_pickle=False))
+            names, progress = list(header["names"]), dict(header["progress"])
+            leaves = _NpzLeaves(path, len(names))
         else:
             payload = flax.serialization.msgpack_restore(path.read_bytes())
             stored = payload["leaves"]
@@ -392,9 +394,44 @@ def read_run_state(path: Path) -> dict:
             leaves = [stored[n] for n in names] if names is not None else [stored[str(i)] for i in range(len(stored))]
             progress = dict(payload["progress"])
     except Exception as err:  # zip, msgpack, KeyError, ValueError: all mean "not a usable checkpoint"
-        raise ConfigError(f"checkpoint {path} is corrupt or truncated ({type(err).__name__}); "
-                          "start a new run or restore the file") from None
+        raise _corrupt(path, err) from None
     return {"leaves": leaves, "names": names, "progress": progress, "path": str(path)}
+
+
+def _corrupt(path: Path, err: BaseException) -> ConfigError:
+    return ConfigError(f"checkpoint {path} is corrupt or truncated ({type(err).__name__}); "
+                       "start a new run or restore the file")
+
+
+class _NpzLeaves(collections.abc.Sequence):
+    """The leaves of a resume.npz, each read from the file when indexed; ``shapes`` from
+    the ``.npy`` headers."""
+
+    def __init__(self, path: Path, count: int):
+        self.path = Path(path)
+        self.shapes = []
+        with zipfile.ZipFile(self.path) as z:
+            for i in range(count):
+                with z.open(f"leaf{i}.npy") as member:
+                    version = np.lib.format.read_magic(member)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    self.shapes.append(tuple(read_header(member)[0]))
+
+    def __len__(self) -> int:
+        return len(self.shapes)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i %= len(self)
+        try:
+            with zipfile.ZipFile(self.path) as z, z.open(f"leaf{i}.npy") as member:
+                return np.lib.format.read_array(member, allow_pickle=False)  # in pieces, into one array
+        except Exception as err:  # a CRC or zip error found now, when the leaf is read
+            raise _corrupt(self.path, err) from None
 
 
 def read_run_progress(path: Path) -> dict:
@@ -422,37 +459,51 @@ def _mismatch(stored: list, expected: list) -> Optional[str]:
     return None
 
 
-def restore_run_state(payload: dict, template):
+def restore_run_state(payload: dict, template, release_template: bool = False):
     """``(loop_state, progress)`` from :func:`read_run_state`'s payload, shaped like ``template``.
 
     Consumes the payload's leaves (each host copy is dropped once it is on the
-    device, so a resume holds one copy of the state at a time). Raises
-    ConfigError, naming the first field, if the stored fields or shapes do not
-    fit the template.
+    device). ``release_template``: free each of the template's arrays of at
+    least 1 MiB before its stored value is put on the device, for a template
+    made only to be replaced (it is unusable afterwards); a resume then holds
+    the state about once, not twice. Raises ConfigError, naming the first
+    field, if the stored fields or shapes do not fit the template.
     """
     raw, where = payload["leaves"], f"checkpoint {payload['path']} does not match this run"
+    stored_shapes = getattr(raw, "shapes", None) or [np.shape(r) for r in raw]
     template_leaves, treedef = jax.tree_util.tree_flatten(template)
     names, data_leaves = _named_leaves(template)
     expected = [np.shape(x) for x in data_leaves]
+    del data_leaves
     if payload.get("names") is not None:
         problem = _mismatch(payload["names"], names)
         if problem:
             raise ConfigError(f"{where}: {problem}; start a new run, or resume with the version that wrote it")
-        for name, r, e in zip(names, raw, expected):
-            if np.shape(r) != e:
-                raise ConfigError(f"{where}: field {name} has shape {np.shape(r)} there, {e} here "
+        for name, r, e in zip(names, stored_shapes, expected):
+            if tuple(r) != tuple(e):
+                raise ConfigError(f"{where}: field {name} has shape {tuple(r)} there, {tuple(e)} here "
                                   "(another env, batch, buffer, network or number of runs)")
-    elif len(raw) != len(expected) or any(np.shape(r) != e for r, e in zip(raw, expected)):
+    elif len(stored_shapes) != len(expected) or any(tuple(r) != tuple(e) for r, e in zip(stored_shapes, expected)):
         raise ConfigError(f"{where}'s configuration")
 
-    def restore(t, i):
-        r, raw[i] = raw[i], None
-        if _is_key(t):
-            return jax.random.wrap_key_data(np.asarray(r), impl=jax.random.key_impl(t))
-        return jax.numpy.asarray(r, dtype=t.dtype)
+    def restore(i):
+        t = template_leaves[i]
+        r = raw[i]
+        if isinstance(raw, list):
+            raw[i] = None
+        impl = jax.random.key_impl(t) if _is_key(t) else None
+        dtype = t.dtype
+        if release_template and isinstance(t, jax.Array) and t.nbytes >= RELEASE_BYTES and not t.is_deleted():
+            t.delete()
+        if impl is not None:
+            return jax.random.wrap_key_data(np.asarray(r), impl=impl)
+        return jax.numpy.asarray(r, dtype=dtype)
 
-    state = jax.tree_util.tree_unflatten(treedef, [restore(t, i) for i, t in enumerate(template_leaves)])
+    state = jax.tree_util.tree_unflatten(treedef, [restore(i) for i in range(len(template_leaves))])
     return state, dict(payload["progress"])
+
+
+RELEASE_BYTES = 2**20  # smaller template arrays are kept: jit may hand back its inputs (hparams) as outputs
 
 
 def load_run_state(path: Path, template):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import math
 import shutil
 import threading
@@ -21,7 +22,7 @@ import numpy as np
 
 from stac_brax import envs
 from stac_brax import config as config_lib
-from stac_brax import compile_cache, distributed, loggers, provenance, python_loop, run_io, sweep
+from stac_brax import compile_cache, distributed, loggers, provenance, python_loop, replay_buffer, run_io, sweep
 from stac_brax.config import Config, ConfigError
 from stac_brax.evaluation import make_evaluate
 from stac_brax.loop import LoopState, init_loop_state, make_chunk
@@ -377,6 +378,15 @@ class _Run:
         return self.counters["diverged"]  # run label -> message, for runs of a batch that diverged
 
 
+def _restart_host_episodes(loop_state, env_state, num_envs: int, batched: bool):
+    """A restored state continued on host envs, which cannot be put back mid-episode: the
+    envs ``init`` has just reset (and the bridge now steps) replace the stored ones, and the
+    episodes the checkpoint cut end at its last transitions (truncated)."""
+    cut = functools.partial(replay_buffer.truncate_last_rows, count=num_envs)
+    buffer = jax.vmap(cut)(loop_state.buffer) if batched else cut(loop_state.buffer)
+    return loop_state.replace(env_state=env_state, buffer=buffer)
+
+
 def _locate(cfg: Config, out, write: bool, resume, overwrite: bool, share) -> tuple:
     """The run directory, and the parsed resume checkpoint (None for a new run); refuses bad ones
     before anything slow."""
@@ -385,9 +395,6 @@ def _locate(cfg: Config, out, write: bool, resume, overwrite: bool, share) -> tu
         if write and share is None:  # with several processes, process 0 checks and all agree
             distributed.on_lead(lambda: run_io.check_writable(run_dir, overwrite=overwrite))
         return run_dir, None
-    if envs.is_host_env(envs.canonical_name(cfg.env)):
-        raise ConfigError(f"--resume: {cfg.env} runs on the host through Gymnasium, whose envs cannot be "
-                          "restored to a checkpoint; start a new run")
     run_dir = Path(resume)
     if share is None:
         run_io.check_resumable(run_dir, check_lock=distributed.is_lead())
@@ -402,10 +409,14 @@ def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: 
     writes = write and distributed.is_lead()
     if len(specs) > 1:
         k_init, k_eval = jax.vmap(jax.random.split, out_axes=1)(sweep.run_keys(specs))
-        loop_state = compiled.init(k_init, sweep.stacked_hparams(setup.agent.hparams, specs))
     else:  # one run (alone, or a worker's one run of a batch: its config is that run's own)
         k_init, k_eval = jax.random.split(jax.random.key(cfg.seed))
-        loop_state = compiled.init(k_init, setup.agent.hparams)
+    host_resume = saved is not None and envs.is_host_env(envs.canonical_name(cfg.env))
+    if host_resume:  # new episodes at the resume point, seeded apart from the run's first ones
+        fold = functools.partial(jax.random.fold_in, data=saved["progress"]["env_steps"])
+        k_init = jax.vmap(fold)(k_init) if len(specs) > 1 else fold(k_init)
+    hparams = sweep.stacked_hparams(setup.agent.hparams, specs) if len(specs) > 1 else setup.agent.hparams
+    loop_state = compiled.init(k_init, hparams)
     run_dirs = [run_dir / spec.label for spec in specs] if len(specs) > 1 or share else [run_dir]
     state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(loop_state))
     checkpoint_every = cfg.checkpoint_every or default_checkpoint_every(cfg, state_bytes)
@@ -413,8 +424,13 @@ def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: 
                 "train_seconds": 0.0, "eval_seconds": 0.0, "diverged": {}}
     rows = [[] for _ in specs]
     if saved is not None:
-        loop_state, counters = run_io.restore_run_state(saved, loop_state)
+        # The host envs init has just reset: kept apart, as the template's big arrays are
+        # released while the stored ones replace them.
+        fresh_envs = jax.tree_util.tree_map(lambda x: x.copy(), loop_state.env_state) if host_resume else None
+        loop_state, counters = run_io.restore_run_state(saved, loop_state, release_template=True)
         counters.setdefault("diverged", {})
+        if host_resume:
+            loop_state = _restart_host_episodes(loop_state, fresh_envs, cfg.num_envs, batched=len(specs) > 1)
         # Rows written after the checkpoint are recomputed identically.
         rows = [[r for r in run_io.read_metrics_csv(d / "metrics.csv") if r["env_steps"] <= counters["env_steps"]]
                 if (d / "metrics.csv").exists() else [] for d in run_dirs]

@@ -2,6 +2,8 @@
 episode bookkeeping, action rescaling, errors, vmap, and a training run."""
 
 import dataclasses
+import shutil
+from pathlib import Path
 
 import gymnasium as gym
 import jax
@@ -11,8 +13,9 @@ import pytest
 from gymnasium import spaces
 
 from stac_brax.envs import gym_bridge
-from stac_brax import runner
+from stac_brax import run_io, runner
 from stac_brax.config import Config
+from tests.conftest import without_timings
 
 PROBE_ID = "GymBridgeProbe-v0"
 
@@ -206,3 +209,34 @@ def test_bipedal_walker_trains_end_to_end(tmp_path):
                           write=False)
     strip = [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in first.rows]
     assert strip == [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in second.rows]
+
+    # --resume: the checkpoint at 1000 transitions continues with new episodes (host envs
+    # cannot be put back mid-episode), the same ones on every resume of that checkpoint.
+    snapshot = tmp_path / "at1000"
+    original = run_io.save_run_state
+
+    def save_and_snapshot(path, loop_state, progress):
+        original(path, loop_state, progress)
+        if progress["env_steps"] == 1000:
+            shutil.copytree(Path(path).parent, snapshot)
+
+    run_io.save_run_state = save_and_snapshot
+    try:
+        runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
+    finally:
+        run_io.save_run_state = original
+    stored, _ = run_io.load_run_state(snapshot / run_io.RESUME_FILE, first.loop_state)
+    copy = tmp_path / "at1000_again"
+    shutil.copytree(snapshot, copy)
+    resumed = runner.train(cfg, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
+    again = runner.train(cfg, progress=False, setup=setup, compiled=compiled, resume=str(copy))
+    assert [r["env_steps"] for r in resumed.rows] == [600, 1000, 1500]
+    assert without_timings(resumed.rows[:2]) == without_timings(first.rows[:2])  # up to the checkpoint
+    assert without_timings(resumed.rows) == without_timings(again.rows)
+    assert resumed.summary["updates"] == first.summary["updates"]
+    # The buffer's first 1000 rows are the checkpoint's; the 500 after it come from new episodes.
+    np.testing.assert_array_equal(np.asarray(resumed.loop_state.buffer.data.obs[:1000]),
+                                  np.asarray(stored.buffer.data.obs[:1000]))
+    after = np.asarray(resumed.loop_state.buffer.data.obs[1000:1002])
+    assert not np.array_equal(after, np.asarray(first.loop_state.buffer.data.obs[1000:1002]))
+    assert int(resumed.loop_state.buffer.size) == 1500

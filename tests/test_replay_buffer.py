@@ -140,3 +140,24 @@ def test_resume_file_of_the_old_buffer_structure_loads(tmp_path):
     assert progress == {"env_steps": 4} and restored.data.log_prob is None
     for a, b in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(new)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_truncate_last_rows_marks_the_cut_episodes_and_wraps_around():
+    buf = replay_buffer.init(6, 3, 2, episode_fields=True)
+    for step in range(4):  # 2 envs x 4 vector steps into 6 rows: the last step wraps to rows 0-1
+        batch = _batch(step, 2)
+        terminated = jnp.asarray([0.0, 1.0]) if step == 3 else jnp.zeros(2)
+        buf = replay_buffer.insert(buf, batch.replace(terminated=terminated, log_prob=jnp.zeros(2),
+                                                      truncated=jnp.zeros(2)))
+    cut = replay_buffer.truncate_last_rows(buf, 2)
+    expected = np.zeros(6)
+    expected[0] = 1.0  # env 0's episode, cut; env 1's (row 1) ended by termination: no flag
+    np.testing.assert_array_equal(np.asarray(cut.data.truncated), expected)
+    np.testing.assert_array_equal(np.asarray(cut.data.terminated), np.asarray(buf.data.terminated))
+    # Fewer rows than envs written: only those rows.
+    part = replay_buffer.insert(replay_buffer.init(6, 3, 2, episode_fields=True),
+                                _batch(0, 1).replace(log_prob=jnp.zeros(1), truncated=jnp.zeros(1)))
+    np.testing.assert_array_equal(np.asarray(replay_buffer.truncate_last_rows(part, 2).data.truncated),
+                                  [1, 0, 0, 0, 0, 0])
+    plain = replay_buffer.insert(replay_buffer.init(6, 3, 2), _batch(0, 2))
+    assert replay_buffer.truncate_last_rows(plain, 2) is plain

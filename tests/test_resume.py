@@ -336,8 +336,8 @@ before = peak_mib()
 run_io.save_run_state(sys.argv[1], state, {"env_steps": 1})
 saved = peak_mib()
 del state
-restored, _ = run_io.load_run_state(sys.argv[1], {"obs": jnp.zeros((100_000, 376)),
-                                                 "next_obs": jnp.zeros((100_000, 376)), "key": jax.random.key(1)})
+template = {"obs": jnp.zeros((100_000, 376)), "next_obs": jnp.zeros((100_000, 376)), "key": jax.random.key(1)}
+restored, _ = run_io.restore_run_state(run_io.read_run_state(sys.argv[1]), template, release_template=True)
 jax.block_until_ready(restored)
 print(state_mib, saved - before, peak_mib() - before)
 """
@@ -349,6 +349,8 @@ def test_saving_and_resuming_a_big_state_hold_one_copy_of_it(tmp_path):
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     state_mib, save_extra, resume_extra = map(float, out.stdout.split())
-    # The state is ~287 MiB; the templates' zeros (2 x 143 MiB) come on top at resume.
+    # The state is two leaves of 143 MiB. Resuming (as the runner does, into a template
+    # it releases) holds at most the template's other leaf, one leaf read from the file
+    # and its device copy: 1.5 states, 0.5 above the state saved.
     assert save_extra < 0.25 * state_mib, (state_mib, save_extra)
-    assert resume_extra < 1.35 * state_mib, (state_mib, resume_extra)
+    assert resume_extra < 0.7 * state_mib, (state_mib, resume_extra)
