@@ -1,8 +1,11 @@
 """Shared fixtures. Compiled programs are module- or session-scoped: compiling
 is the slow part of every JAX test on a 2-core machine."""
 
+import contextlib
 import os
+import shutil
 import tempfile
+from pathlib import Path
 
 import jax
 import pytest
@@ -68,3 +71,24 @@ def tiny_run(tiny_setup, tiny_compiled, tmp_path_factory):
 def without_timings(rows):
     """Metrics rows minus the wall-clock columns, which legitimately differ between runs."""
     return [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]
+
+
+
+@contextlib.contextmanager
+def snapshot_checkpoint(env_steps: int, snapshot: Path):
+    """Inside the block, copies the run directory to ``snapshot`` when its checkpoint at
+    ``env_steps`` is written: what a kill just after that checkpoint leaves behind."""
+    from stac_brax import run_io
+
+    original = run_io.save_run_state
+
+    def save_and_snapshot(path, loop_state, progress):
+        original(path, loop_state, progress)
+        if progress["env_steps"] == env_steps:
+            shutil.copytree(Path(path).parent, snapshot)
+
+    run_io.save_run_state = save_and_snapshot
+    try:
+        yield
+    finally:
+        run_io.save_run_state = original

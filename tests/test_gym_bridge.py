@@ -3,7 +3,6 @@ episode bookkeeping, action rescaling, errors, vmap, and a training run."""
 
 import dataclasses
 import shutil
-from pathlib import Path
 
 import gymnasium as gym
 import jax
@@ -15,7 +14,7 @@ from gymnasium import spaces
 from stac_brax.envs import gym_bridge
 from stac_brax import run_io, runner
 from stac_brax.config import Config
-from tests.conftest import without_timings
+from tests.conftest import snapshot_checkpoint, without_timings
 
 PROBE_ID = "GymBridgeProbe-v0"
 
@@ -213,18 +212,8 @@ def test_bipedal_walker_trains_end_to_end(tmp_path):
     # --resume: the checkpoint at 1000 transitions continues with new episodes (host envs
     # cannot be put back mid-episode), the same ones on every resume of that checkpoint.
     snapshot = tmp_path / "at1000"
-    original = run_io.save_run_state
-
-    def save_and_snapshot(path, loop_state, progress):
-        original(path, loop_state, progress)
-        if progress["env_steps"] == 1000:
-            shutil.copytree(Path(path).parent, snapshot)
-
-    run_io.save_run_state = save_and_snapshot
-    try:
+    with snapshot_checkpoint(1000, snapshot):
         runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
-    finally:
-        run_io.save_run_state = original
     stored, _ = run_io.load_run_state(snapshot / run_io.RESUME_FILE, first.loop_state)
     copy = tmp_path / "at1000_again"
     shutil.copytree(snapshot, copy)

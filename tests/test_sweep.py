@@ -3,8 +3,6 @@ single runs, the batch's run directory, resume, and the report over it."""
 
 import dataclasses
 import json
-import shutil
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -13,7 +11,7 @@ import pytest
 from stac_brax.algos import make_agent
 from stac_brax import distributed, replay_buffer, report, run_io, runner, sweep
 from stac_brax.config import ConfigError
-from tests.conftest import TINY, without_timings
+from tests.conftest import TINY, snapshot_checkpoint, without_timings
 
 # Section 6.1's pessimism x dropout grid at TINY sizes: 4 runs, the second is
 # TINY itself. The sweep notebook's small setting is this same program, so the
@@ -153,20 +151,11 @@ def test_batch_directory_holds_one_ordinary_run_directory_per_run(batch_run):
     assert len(batch_run.rows) == 4 and batch_run.rows[1][-1]["updates"] > 0
 
 
-def test_a_batch_resumes_to_the_uninterrupted_result(batch_setup, batch_compiled, batch_run, tmp_path,
-                                                     monkeypatch):
+def test_a_batch_resumes_to_the_uninterrupted_result(batch_setup, batch_compiled, batch_run, tmp_path):
     snapshot = tmp_path / "interrupted"
-    original = run_io.save_run_state
-
-    def save_and_snapshot(path, loop_state, progress):
-        original(path, loop_state, progress)
-        if progress["env_steps"] == 2000:
-            shutil.copytree(Path(path).parent, snapshot)
-
-    monkeypatch.setattr(run_io, "save_run_state", save_and_snapshot)
-    full = runner.train(BATCH, out=str(tmp_path / "full"), progress=False, setup=batch_setup,
-                        compiled=batch_compiled)
-    monkeypatch.setattr(run_io, "save_run_state", original)
+    with snapshot_checkpoint(2000, snapshot):
+        full = runner.train(BATCH, out=str(tmp_path / "full"), progress=False, setup=batch_setup,
+                            compiled=batch_compiled)
     resumed = runner.train(BATCH, progress=False, setup=batch_setup, compiled=batch_compiled, resume=str(snapshot))
     for a, b in zip(resumed.rows, full.rows):
         assert without_timings(a) == without_timings(b)
