@@ -428,16 +428,15 @@ def test_adapt_runs_with_the_real_stac_agent_under_jit():
 # -- in the training loop (--beta auto) ---------------------------------------------
 
 import dataclasses as _dataclasses
-import shutil as _shutil
-from pathlib import Path as _Path
 
 import pytest as _pytest
 
 from stac_brax import config as _config
 from stac_brax import report as _report
-from stac_brax import run_io as _run_io
 from stac_brax import runner as _runner
-from tests.conftest import TINY as _TINY, without_timings as _without_timings
+from tests.conftest import TINY as _TINY
+from tests.conftest import snapshot_checkpoint as _snapshot_checkpoint
+from tests.conftest import without_timings as _without_timings
 
 # A window of 100 vector steps: adjustments at 1000, 2000 and 3000 transitions.
 AUTO = _dataclasses.replace(_TINY, beta="auto", beta_auto_window=400, checkpoint_every=800)
@@ -449,18 +448,11 @@ def auto_programs():
     return setup, _runner.compile_run(setup)
 
 
-def test_auto_beta_moves_within_bounds_is_logged_and_resumes_exactly(auto_programs, tmp_path, monkeypatch):
+def test_auto_beta_moves_within_bounds_is_logged_and_resumes_exactly(auto_programs, tmp_path):
     setup, compiled = auto_programs
-    snapshot, original = tmp_path / "interrupted", _run_io.save_run_state
-
-    def save_and_snapshot(path, loop_state, progress):  # what a kill after the checkpoint at 1600 leaves
-        original(path, loop_state, progress)
-        if progress["env_steps"] == 1600:
-            _shutil.copytree(_Path(path).parent, snapshot)
-
-    monkeypatch.setattr(_run_io, "save_run_state", save_and_snapshot)
-    full = _runner.train(AUTO, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
-    monkeypatch.setattr(_run_io, "save_run_state", original)
+    snapshot = tmp_path / "interrupted"
+    with _snapshot_checkpoint(1600, snapshot):
+        full = _runner.train(AUTO, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
 
     betas = [row["beta"] for row in full.rows]
     assert [row["beta_adjustments"] for row in full.rows] == [1.0, 2.0, 3.0]  # adjustments so far
