@@ -422,25 +422,13 @@ class _NpzLeaves(collections.abc.Sequence):
         return len(self.shapes)
 
     def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
-        if not -len(self) <= i < len(self):
-            raise IndexError(i)
-        i %= len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)  # ends iteration
         try:
             with zipfile.ZipFile(self.path) as z, z.open(f"leaf{i}.npy") as member:
                 return np.lib.format.read_array(member, allow_pickle=False)  # in pieces, into one array
         except Exception as err:  # a CRC or zip error found now, when the leaf is read
             raise _corrupt(self.path, err) from None
-
-
-def read_run_progress(path: Path) -> dict:
-    """The ``progress`` of a file of :func:`save_run_state`, without reading its leaves."""
-    path = existing_resume_path(path) or Path(path)
-    if _is_npz(path):
-        with zipfile.ZipFile(path) as z:
-            return dict(json.loads(z.read(STATE_MEMBER))["progress"])
-    return read_run_state(path)["progress"]
 
 
 def _mismatch(stored: list, expected: list) -> Optional[str]:

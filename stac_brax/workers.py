@@ -107,7 +107,8 @@ def train(cfg: Config, run_dir: Path, progress: bool = True, resume: bool = Fals
     # On --resume, a worker whose runs all finished is not started again, and one stopped
     # before its first checkpoint starts its runs afresh.
     todo = [i for i in range(workers) if not (resume and _finished(cfg, run_dir, shares[i]))]
-    procs = [_start(run_dir, i, cores[i], resume and run_io.existing_resume_path(run_dir / _resume_name(i)) is not None) for i in todo]
+    procs = [_start(run_dir, i, cores[i], resume and run_io.existing_resume_path(run_dir / _resume_name(i)) is not None)
+             for i in todo]
     try:
         diverged = _watch(cfg, procs, [shares[i] for i in todo], run_dir, progress, indices=todo)
     except KeyboardInterrupt:
@@ -127,7 +128,7 @@ def _resumed_from(run_dir: Path, workers: int) -> int:
     paths = [run_io.existing_resume_path(run_dir / _resume_name(i)) for i in range(workers)]
     if None in paths:
         return 0
-    return min(run_io.read_run_progress(path)["env_steps"] for path in paths)
+    return min(run_io.read_run_state(path)["progress"]["env_steps"] for path in paths)  # npz: header only
 
 
 def is_worker_batch(run_dir: Path) -> bool:

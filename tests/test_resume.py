@@ -308,14 +308,14 @@ def test_an_earlier_versions_msgpack_state_is_resumed_then_replaced_by_the_npz(t
     run_io.check_resumable(tmp_path, check_lock=False)  # no resume.npz, yet resumable
     restored, progress = run_io.load_run_state(path, state)
     np.testing.assert_array_equal(restored["buffer"], state["buffer"])
-    assert progress == {"env_steps": 40, "diverged": {}} and run_io.read_run_progress(path) == progress
+    assert progress == {"env_steps": 40, "diverged": {}} and run_io.read_run_state(path)["progress"] == progress
 
     run_io.save_run_state(path, restored, {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": np.float64(1.5)})
     assert not legacy.exists() and run_io.existing_resume_path(path) == path
     with open(path, "rb") as f:
         assert f.read(4) == b"PK\x03\x04"  # a zip of .npy members, which np.load reads too
     assert sorted(np.load(path).files) == ["leaf0", "leaf1", "state.json"]
-    assert run_io.read_run_progress(path) == {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": 1.5}
+    assert run_io.read_run_state(path)["progress"] == {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": 1.5}
     restored, _ = run_io.load_run_state(path, state)
     np.testing.assert_array_equal(restored["buffer"], state["buffer"])
     assert int(restored["ptr"]) == 2
