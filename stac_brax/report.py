@@ -200,11 +200,12 @@ def plot_batch(batch_dir: Path, path: Path) -> None:
         plot_cells(by_setting, "eval_return", path, f"{env}: eval return", "episode return")
 
 
-def plot_summary(cells: dict, path: Path) -> bool:
+def plot_summary(cells: dict, path: Path) -> list:
     """All tasks in one figure: each algorithm's final return (mean +- std over seeds) divided by
     the paper's STAC mean on that task, with the paper's own figures (hollow) beside.
 
-    Tasks whose paper row has no STAC final return are left out. Returns whether anything was drawn.
+    Tasks whose paper row has no STAC final return are left out. Returns the legend's labels,
+    one per series drawn (empty, and no file, when there is nothing to draw).
     """
     import matplotlib
 
@@ -217,11 +218,19 @@ def plot_summary(cells: dict, path: Path) -> bool:
         if "STAC" in row:
             tasks.append((env, row))
     if not tasks:
-        return False
+        return []
     columns = sorted({paper_results.paper_column(runs[0].config) for env, _ in tasks
                       for runs in cells[env].values()} - {None})
     fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.6))
     width = 0.8 / max(1, len(columns))
+    labels = []
+
+    def label(name):  # a series is labelled at its first point, which need not be on the first task
+        if name in labels:
+            return None
+        labels.append(name)
+        return name
+
     for j, column in enumerate(columns):
         color = f"C{j}"
         for i, (env, row) in enumerate(tasks):
@@ -231,10 +240,10 @@ def plot_summary(cells: dict, path: Path) -> bool:
             if ours:
                 finals = [r.rows[-1]["eval_return"] for r in ours[0]]
                 ax.errorbar(x, np.mean(finals) / scale, yerr=np.std(finals) / scale, fmt="o", color=color,
-                            label=column if i == 0 else None, capsize=3)
+                            label=label(column), capsize=3)
             if column in row:
                 ax.plot(x + width / 4, row[column][0] / scale, "o", mfc="none", color=color,
-                        label=f"{column} (paper)" if i == 0 else None)
+                        label=label(f"{column} (paper)"))
     ax.axhline(1.0, color="grey", lw=0.8, ls=":")
     ax.set_xticks(range(len(tasks)), [f"{env}\n({paper_results.task_id(env)})" for env, _ in tasks], fontsize=8)
     ax.set_ylabel("final return / paper's STAC mean")
@@ -244,7 +253,7 @@ def plot_summary(cells: dict, path: Path) -> bool:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-    return True
+    return labels
 
 
 def write_report(paths, out: Path, paper: bool = False) -> list:

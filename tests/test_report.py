@@ -100,3 +100,14 @@ def test_paper_report_draws_the_normalised_summary_of_the_papers_tasks(runs, tmp
     assert (tmp_path / "report" / "summary_normalised.png").stat().st_size > 0
     assert not (tmp_path / "plain" / "summary_normalised.png").exists()
     assert tmp_path / "plain" / "summary_normalised.png" not in report.write_report([runs], tmp_path / "plain")
+
+
+def test_the_summary_labels_an_algorithm_whose_first_task_lacks_it(tmp_path):
+    # halfcheetah (first in order) has STAC only; hopper has both: SAC must still be in the legend.
+    runs = [make_run(tmp_path / "halfcheetah-stac", (1, 2), env="halfcheetah", algo="stac"),
+            make_run(tmp_path / "hopper-stac", (1, 2), env="hopper", algo="stac"),
+            make_run(tmp_path / "hopper-sac", (1, 2), env="hopper", algo="sac")]
+    cells = report.group_runs(report.find_runs(runs))
+    labels = report.plot_summary(cells, tmp_path / "summary.png")
+    assert sorted(labels) == ["SAC", "SAC (paper)", "STAC", "STAC (paper)"]
+    assert report.plot_summary({}, tmp_path / "none.png") == []
