@@ -13,6 +13,8 @@ Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
   table1_final_return.{md,csv}   final eval return, mean +- std over seeds
   table2_mean_return.{md,csv}    eval return averaged over the whole run, mean +- std over seeds
   returns_<env>.png              eval return against transitions, mean with shaded std over seeds
+                                 (<env> with ':' and other characters unsafe in file names as '_':
+                                 gym:Humanoid-v4 -> gym_Humanoid-v4)
   value_error_<env>.png          value-estimation error (critic mu minus realised soft return)
   beta_<env>.png                 beta over training, for the settings that log it (STAC's --beta auto,
                                  TOP-SAC's optimism)
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import re
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -44,6 +47,12 @@ class Run(NamedTuple):
     path: Path
     config: dict
     rows: list  # metrics.csv rows (floats)
+
+
+def file_stem(env: str) -> str:
+    """``env`` as a portable file-name part: ``gym:Humanoid-v4`` -> ``gym_Humanoid-v4`` (no ':' for
+    Windows checkouts and Markdown links)."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", env)
 
 
 def find_runs(paths) -> list:
@@ -273,13 +282,13 @@ def write_report(paths, out: Path, paper: bool = False) -> list:
     for env, by_setting in cells.items():
         for metric, stem, ylabel in (("eval_return", "returns", "episode return"),
                                      ("value_error", "value_error", "value error (mu - realised soft return)")):
-            path = out / f"{stem}_{env}.png"
+            path = out / f"{stem}_{file_stem(env)}.png"
             plot_cells(by_setting, metric, path, f"{env}: {ylabel}", ylabel)
             written.append(path)
         logging_beta = {label: runs for label, runs in by_setting.items()
                         if all(run.rows and "beta" in run.rows[0] for run in runs)}
         if logging_beta:
-            path = out / f"beta_{env}.png"
+            path = out / f"beta_{file_stem(env)}.png"
             plot_cells(logging_beta, "beta", path, f"{env}: beta over training", "beta")
             written.append(path)
     if paper and plot_summary(cells, out / "summary_normalised.png"):

@@ -111,3 +111,11 @@ def test_the_summary_labels_an_algorithm_whose_first_task_lacks_it(tmp_path):
     labels = report.plot_summary(cells, tmp_path / "summary.png")
     assert sorted(labels) == ["SAC", "SAC (paper)", "STAC", "STAC (paper)"]
     assert report.plot_summary({}, tmp_path / "none.png") == []
+
+
+def test_figures_of_a_bridge_env_have_portable_file_names(tmp_path):
+    run = make_run(tmp_path / "runs" / "idp", (1, 2), env="gym:InvertedDoublePendulum-v4", algo="stac")
+    written = {p.name for p in report.write_report([run], tmp_path / "report", paper=True)}
+    assert {"returns_gym_InvertedDoublePendulum-v4.png", "value_error_gym_InvertedDoublePendulum-v4.png",
+            "summary_normalised.png"} <= written
+    assert not any(":" in name for name in written)
