@@ -447,6 +447,9 @@ def _mismatch(stored: list, expected: list) -> Optional[str]:
     return None
 
 
+RELEASE_BYTES = 2**20  # smaller template arrays are kept: jit may hand back its inputs (hparams) as outputs
+
+
 def restore_run_state(payload: dict, template, release_template: bool = False):
     """``(loop_state, progress)`` from :func:`read_run_state`'s payload, shaped like ``template``.
 
@@ -489,9 +492,6 @@ def restore_run_state(payload: dict, template, release_template: bool = False):
 
     state = jax.tree_util.tree_unflatten(treedef, [restore(i) for i in range(len(template_leaves))])
     return state, dict(payload["progress"])
-
-
-RELEASE_BYTES = 2**20  # smaller template arrays are kept: jit may hand back its inputs (hparams) as outputs
 
 
 def load_run_state(path: Path, template):

@@ -6,6 +6,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from unittest import mock
 
 import jax
 import pytest
@@ -73,7 +74,6 @@ def without_timings(rows):
     return [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]
 
 
-
 @contextlib.contextmanager
 def snapshot_checkpoint(env_steps: int, snapshot: Path):
     """Inside the block, copies the run directory to ``snapshot`` when its checkpoint at
@@ -87,8 +87,5 @@ def snapshot_checkpoint(env_steps: int, snapshot: Path):
         if progress["env_steps"] == env_steps:
             shutil.copytree(Path(path).parent, snapshot)
 
-    run_io.save_run_state = save_and_snapshot
-    try:
+    with mock.patch.object(run_io, "save_run_state", save_and_snapshot):
         yield
-    finally:
-        run_io.save_run_state = original
