@@ -4,6 +4,7 @@
     python benchmarks/paper_tasks.py --status     # each batch's progress, as a Markdown table
     python benchmarks/paper_tasks.py --only walker2d halfcheetah
     python benchmarks/paper_tasks.py --study beta  # --beta auto and beta 0 beside Table 5's beta
+    python benchmarks/paper_tasks.py --study bandit  # --beta bandit beside them
 
 Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
 program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
@@ -21,7 +22,8 @@ again to continue.
 ``--beta auto`` and with ``--beta 0`` on hopper, halfcheetah and
 InvertedDoublePendulum-v4 (``<task>-stac-beta_auto-<budget>k``,
 ``<task>-stac-beta0-<budget>k``), to set beside the campaign's STAC batch,
-which has Table 5's beta.
+which has Table 5's beta. ``--study bandit`` runs STAC with ``--beta bandit``
+on the same tasks (``<task>-stac-beta_bandit-<budget>k``).
 
 ``--status`` reads only metrics.csv: per batch, the transitions of the least
 advanced seed, the mean +- std over seeds of the last evaluation every seed
@@ -106,7 +108,9 @@ CAMPAIGN = tuple(Batch(task, algo) for task in TASKS for algo in ALGOS)
 BETA_STUDY = tuple(Batch(task, "stac", flags, tag)
                    for task in TASKS if task.name in ("hopper", "halfcheetah", "InvertedDoublePendulum-v4")
                    for flags, tag in ((("--beta", "auto"), "beta_auto"), (("--beta", "0"), "beta0")))
-STUDIES = {"campaign": CAMPAIGN, "beta": BETA_STUDY}
+BANDIT_STUDY = tuple(Batch(task, "stac", ("--beta", "bandit"), "beta_bandit")
+                     for task in TASKS if task.name in ("hopper", "halfcheetah", "InvertedDoublePendulum-v4"))
+STUDIES = {"campaign": CAMPAIGN, "beta": BETA_STUDY, "bandit": BANDIT_STUDY}
 
 
 def state(directory: Path) -> str:
@@ -166,7 +170,8 @@ def main():
                    help="these tasks only (default: all, in the campaign's order)")
     p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS))
     p.add_argument("--study", choices=list(STUDIES), default="campaign",
-                   help="which batches: the paper's STAC and SAC (campaign) or the adaptive-beta study (beta)")
+                   help="which batches: the paper's STAC and SAC (campaign), the adaptive-beta study (beta) or "
+                        "its bandit rule (bandit)")
     p.add_argument("--cores", type=int, default=len(usable_cores()), help="batches at a time, one per core")
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "runs"))

@@ -16,7 +16,7 @@ from pathlib import Path
 import typing
 from typing import get_args, get_origin
 
-from stac_brax.config import Config, ConfigError, field_help
+from stac_brax.config import BETA_RULES, Config, ConfigError, field_help
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -35,12 +35,19 @@ def _widths(text: str) -> tuple:
 
 
 def _beta(text: str):
-    if text.strip().lower() == "auto":
-        return "auto"
+    if text.strip().lower() in BETA_RULES:
+        return text.strip().lower()
     try:
         return float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or auto, got '{text}'") from None
+        raise argparse.ArgumentTypeError(f"expected a number, auto or bandit, got '{text}'") from None
+
+
+def _numbers(text: str) -> tuple:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got '{text}'") from None
 
 
 def build_parser(explicit_only: bool = False) -> argparse.ArgumentParser:
@@ -64,8 +71,12 @@ def build_parser(explicit_only: bool = False) -> argparse.ArgumentParser:
                                 **_default(None, explicit_only))
             continue
         kind = types[f.name]
-        if f.name == "beta":  # a number, or auto
+        if f.name == "beta":  # a number, auto or bandit
             kind = _beta
+        elif f.name == "beta_bandit_arms":
+            parser.add_argument("--beta_bandit_arms", type=_numbers, help=help_text + " (e.g. 0,0.5,1)",
+                                **_default(f.default, explicit_only))
+            continue
         elif get_origin(kind) is not None:  # Optional[X]
             kind = next(a for a in get_args(kind) if a is not type(None))
         if kind is bool:

@@ -52,6 +52,9 @@ NUM_QUANTILES = 25  # per critic, TQC and TOP-SAC (Table 4)
 DEFAULT_BETA = 0.5
 DEFAULT_DROPOUT = 0.01
 DEFAULT_TOTAL_STEPS = 300_000
+# --beta bandit's arms: every beta Table 5 tunes a task to.
+BANDIT_ARMS = (0.0, 0.25, 0.5, 1.0)
+BETA_RULES = ("auto", "bandit")
 
 
 class ConfigError(ValueError):
@@ -100,7 +103,8 @@ class Config:
         "on every device, which all run the same updates. (docs/distributed.md).")
     beta: Union[float, str, None] = option(None,
         "STAC only: pessimism on the critic's sigma in TD target and policy loss (preset: Table 5); 'auto' "
-        "learns it online from the critic's measured bias on recent finished episodes (docs/algorithm.md).")
+        "learns it online from the critic's measured bias on recent finished episodes; 'bandit' picks it "
+        "among --beta_bandit_arms after every training episode, TOP's bandit (docs/algorithm.md).")
     beta_auto_start: float = option(0.5, "--beta auto: beta before the first adjustment.")
     beta_auto_rate: float = option(0.01,
         "--beta auto: step per adjustment (one per 1000 transitions), times the measured bias over its "
@@ -109,6 +113,8 @@ class Config:
     beta_auto_window: Optional[int] = option(None,
         "--beta auto: recent transitions read back to measure the bias (default: 2 * episode_length * "
         "num_envs, at least one whole episode per env).")
+    beta_bandit_arms: tuple = option(BANDIT_ARMS,
+        "--beta bandit: the betas it chooses among (default: the values Table 5 tunes beta to).")
     dropout: Optional[float] = option(None,
         "Dropout rate in [0, 1) of critic and policy for stac (preset: Table 5); of the critics only for the "
         "baselines (default: droq 0.01, others 0).")
@@ -153,8 +159,21 @@ class Config:
 
     @property
     def beta_is_auto(self) -> bool:
-        """Whether beta is learned online (``--beta auto``, stac_brax.adaptive_beta)."""
-        return isinstance(self.beta, str)
+        """Whether beta is learned online from the critic's bias (``--beta auto``, stac_brax.adaptive_beta)."""
+        return self.beta == "auto"
+
+    @property
+    def beta_is_bandit(self) -> bool:
+        """Whether a bandit picks beta among ``beta_bandit_arms`` (``--beta bandit``, stac_brax.bandit)."""
+        return self.beta == "bandit"
+
+    @property
+    def initial_beta(self) -> float:
+        """The agent's beta before a rule moves it: the number given, --beta auto's start value, or
+        --beta bandit's first arm (the loop replaces that with the bandit's first draw)."""
+        if self.beta_is_auto:
+            return self.beta_auto_start
+        return self.beta_bandit_arms[0] if self.beta_is_bandit else self.beta
 
     @property
     def steps_per_chunk(self) -> int:
@@ -198,6 +217,7 @@ class Config:
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
         d["sweep"] = list(self.sweep)
+        d["beta_bandit_arms"] = list(self.beta_bandit_arms)
         return d
 
     @classmethod
@@ -207,7 +227,7 @@ class Config:
         if unknown:
             raise ConfigError(f"unknown config fields: {', '.join(unknown)}")
         d = dict(d)
-        for name in ("hidden", "sweep"):
+        for name in ("hidden", "sweep", "beta_bandit_arms"):
             if name in d:
                 d[name] = tuple(d[name])
         return cls(**d)
@@ -247,23 +267,31 @@ def _check_utd(cfg: Config) -> None:
                           f"step, which must be a whole number >= 1; nearest: --utd {valid}")
 
 
+def _is_beta(x) -> bool:
+    return not isinstance(x, bool) and isinstance(x, (int, float)) and x >= 0 and math.isfinite(x)
+
+
 def _check_beta(cfg: Config) -> None:
-    """--beta: a finite number >= 0, or 'auto' for STAC with its rule's settings in range."""
-    if not cfg.beta_is_auto:
-        if isinstance(cfg.beta, bool) or not isinstance(cfg.beta, (int, float)) or not (
-                cfg.beta >= 0 and math.isfinite(cfg.beta)):
-            raise ConfigError(f"--beta must be a finite number >= 0 or auto, got {cfg.beta!r}")
+    """--beta: a finite number >= 0, or 'auto' / 'bandit' for STAC with its rule's settings in range."""
+    if not isinstance(cfg.beta, str):
+        if not _is_beta(cfg.beta):
+            raise ConfigError(f"--beta must be a finite number >= 0, auto or bandit, got {cfg.beta!r}")
         return
-    if cfg.beta != "auto":
-        raise ConfigError(f"--beta must be a finite number >= 0 or auto, got {cfg.beta!r}")
+    if cfg.beta not in BETA_RULES:
+        raise ConfigError(f"--beta must be a finite number >= 0, auto or bandit, got {cfg.beta!r}")
     if cfg.algo != "stac":
-        raise ConfigError(f"--beta auto is STAC's adaptive pessimism; --algo {cfg.algo} has no beta")
+        raise ConfigError(f"--beta {cfg.beta} is STAC's adaptive pessimism; --algo {cfg.algo} has no beta")
     if cfg.loop != "fused":
-        raise ConfigError("--beta auto needs --loop fused")
+        raise ConfigError(f"--beta {cfg.beta} needs --loop fused")
     if cfg.shard_envs:
-        raise ConfigError("--beta auto reads each env's episodes back from one replay buffer: drop --shard_envs")
+        raise ConfigError(f"--beta {cfg.beta} learns one beta from all the run's envs: drop --shard_envs")
     if any(name == "beta" for name, _ in cfg.sweep):
-        raise ConfigError("--beta auto learns beta: drop beta from --sweep")
+        raise ConfigError(f"--beta {cfg.beta} learns beta: drop beta from --sweep")
+    if cfg.beta_is_bandit:
+        arms = cfg.beta_bandit_arms
+        if not (isinstance(arms, tuple) and len(arms) >= 2 and all(_is_beta(a) for a in arms)):
+            raise ConfigError(f"--beta_bandit_arms must be two or more finite numbers >= 0, got {arms!r}")
+        return
     if not (cfg.beta_auto_max > 0 and math.isfinite(cfg.beta_auto_max)):
         raise ConfigError(f"--beta_auto_max must be a finite number > 0, got {cfg.beta_auto_max}")
     if not 0 <= cfg.beta_auto_start <= cfg.beta_auto_max:

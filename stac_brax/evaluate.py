@@ -104,10 +104,9 @@ def load_run(run_dir: Path, episodes: Optional[int] = None, deterministic: bool 
 
     # Neither the replay buffer nor the training envs exist here; shrinking them
     # keeps prepare()'s free-memory check from refusing a big run on a small machine.
-    # Evaluation reads no beta: a learned one (--beta auto), which needs a buffer, is set aside.
+    # Evaluation reads no beta: a learned one (--beta auto or bandit), which needs a buffer, is set aside.
     cfg = dataclasses.replace(cfg, eval_episodes=cfg.eval_episodes if episodes is None else episodes,
-                              eval_deterministic=deterministic, buffer_size=1, num_envs=1,
-                              beta=cfg.beta_auto_start if cfg.beta_is_auto else cfg.beta)
+                              eval_deterministic=deterministic, buffer_size=1, num_envs=1, beta=cfg.initial_beta)
     try:
         cfg, _, agent, env = runner.prepare(cfg)  # evaluation envs, separate from training envs
     except ConfigError as err:

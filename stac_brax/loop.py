@@ -12,7 +12,9 @@ metrics)``, a pure function that runs ``cfg.steps_per_chunk`` vector steps with
 4. hands the returns of the episodes that just ended to the agent's
    ``on_episodes`` hook, if it has one (TOP-SAC's optimism bandit),
 5. with ``--beta auto``, adjusts STAC's beta when due from the critic's bias on
-   the recent finished episodes of the buffer (:mod:`stac_brax.adaptive_beta`).
+   the recent finished episodes of the buffer (:mod:`stac_brax.adaptive_beta`);
+   with ``--beta bandit``, feeds the returns of the episodes that just ended to
+   a bandit over ``beta_bandit_arms`` and sets beta to its arm (:mod:`stac_brax.bandit`).
 
 The loop is generic over the :class:`~stac_brax.agent.Agent` (STAC or a
 baseline of :mod:`stac_brax.algos`): it logs the agent's own ``metric_names``.
@@ -30,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from stac_brax import envs
-from stac_brax import adaptive_beta, replay_buffer
+from stac_brax import adaptive_beta, bandit, replay_buffer
 from stac_brax.replay_buffer import ReplayBuffer, Transition
 from stac_brax.agent import Agent
 
@@ -47,24 +49,38 @@ class LoopState:
     env_steps: jax.Array  # int32 (), transitions collected so far
     # --beta auto: the controller's state (hparams.beta is the beta it sets); None (no leaves) otherwise.
     beta_control: Optional[adaptive_beta.BetaControlState] = None
+    # --beta bandit: the bandit choosing beta (hparams.beta is its arm's beta); None otherwise.
+    beta_bandit: Optional[bandit.BanditState] = None
 
 
-def init_loop_state(cfg, env, agent: Agent, key) -> LoopState:
-    """Fresh envs, empty buffer of ``cfg.buffer_capacity`` rows, fresh networks."""
+def init_loop_state(cfg, env, agent: Agent, key, hparams=None) -> LoopState:
+    """Fresh envs, empty buffer of ``cfg.buffer_capacity`` rows, fresh networks; ``hparams``
+    (default: the agent's) with beta set to the bandit's first arm under --beta bandit."""
     k_env, k_agent, k_loop = jax.random.split(key, 3)
     env_state = envs.batch_reset(env)(jax.random.split(k_env, cfg.num_envs))
     # --beta auto reads episodes back from the buffer: it also stores log pi(a|s) and truncation.
     buffer = replay_buffer.init(cfg.buffer_capacity, env.observation_size, env.action_size,
                                 episode_fields=cfg.beta_is_auto)
+    hparams, beta_bandit = agent.hparams if hparams is None else hparams, None
+    if cfg.beta_is_bandit:
+        # A key of its own, folded in, so that the other draws stay those of a run without it.
+        beta_bandit = bandit.init_bandit(jax.random.fold_in(key, 1), len(cfg.beta_bandit_arms))
+        hparams = hparams.replace(beta=bandit_beta(cfg, beta_bandit))
     return LoopState(
         env_state=env_state,
         buffer=buffer,
         train=agent.init(k_agent),
-        hparams=agent.hparams,
+        hparams=hparams,
         key=k_loop,
         env_steps=jnp.zeros((), jnp.int32),
         beta_control=adaptive_beta.init_control_state() if cfg.beta_is_auto else None,
+        beta_bandit=beta_bandit,
     )
+
+
+def bandit_beta(cfg, b: bandit.BanditState):
+    """--beta bandit: the beta of the arm in use, float32 ()."""
+    return jnp.asarray(cfg.beta_bandit_arms, jnp.float32)[b.arm]
 
 
 LOOP_METRICS = ("updates", "episodes", "train_return", "train_length")
@@ -81,6 +97,12 @@ def beta_metrics(ls: LoopState) -> dict:
     values = (ls.hparams.beta, control.num_adjustments, control.bias, control.mean_mu, control.mean_return,
               control.count, control.ma)
     return {name: jnp.asarray(v, jnp.float32) for name, v in zip(BETA_METRICS, values)}
+
+
+def bandit_metrics(ls: LoopState) -> dict:
+    """--beta bandit's state as metrics: current beta and the episodes it has been fed so far."""
+    return {"beta": jnp.asarray(ls.hparams.beta, jnp.float32),
+            "beta_bandit_feedbacks": ls.beta_bandit.num_feedback.astype(jnp.float32)}
 
 
 def chunk_metric_names(agent: Agent) -> tuple:
@@ -176,10 +198,17 @@ def make_chunk(cfg, env, agent: Agent):
         if agent.on_episodes is not None:
             # E.g. TOP's bandit: learns from the returns of the episodes that just ended.
             train = agent.on_episodes(train, env_state.info["last_return"], env_state.done)
+        hparams = ls.hparams
+        if cfg.beta_is_bandit:  # the next vector step acts and updates with the newly drawn arm's beta
+            beta_bandit = bandit.bandit_on_episodes(ls.beta_bandit, env_state.info["last_return"], env_state.done)
+            hparams = hparams.replace(beta=bandit_beta(cfg, beta_bandit))
         stats = dict(update_sums)
         stats["updates"] = jnp.where(do_update, updates_per_step, 0).astype(jnp.float32)
         stats.update(episode_sums(env_state))
-        new_ls = ls.replace(env_state=env_state, buffer=buffer, train=train, key=key, env_steps=env_steps)
+        new_ls = ls.replace(env_state=env_state, buffer=buffer, train=train, key=key, env_steps=env_steps,
+                            hparams=hparams)
+        if cfg.beta_is_bandit:
+            new_ls = new_ls.replace(beta_bandit=beta_bandit)
         if auto:
             control, beta, _ = adaptive_beta.adapt(ls.beta_control, ls.hparams.beta, buffer, train, agent,
                                                    ls.hparams, env_steps, k_adapt[0], rule)
@@ -199,6 +228,8 @@ def make_chunk(cfg, env, agent: Agent):
         metrics = chunk_averages(sums, update_metrics, ls.train)
         if auto:
             metrics.update(beta_metrics(ls))
+        if cfg.beta_is_bandit:
+            metrics.update(bandit_metrics(ls))
         return ls, metrics
 
     return chunk

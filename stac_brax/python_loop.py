@@ -38,7 +38,6 @@ as for the fused loop; ``--seeds`` and ``--sweep`` need the fused loop (ConfigEr
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import NamedTuple, Optional
 
@@ -126,7 +125,7 @@ def compile_programs(setup, evaluate=None) -> Programs:
     fns = make_programs(cfg, env, agent)
     t0 = time.perf_counter()
     key = jax.random.key(0)
-    init_fn = jax.jit(lambda k, hparams: init_loop_state(cfg, env, agent, k).replace(hparams=hparams))
+    init_fn = jax.jit(lambda k, hparams: init_loop_state(cfg, env, agent, k, hparams))
     init = init_fn.lower(key, agent.hparams).compile()
     ls = jax.eval_shape(init_fn, key, agent.hparams)
     sums = jax.eval_shape(lambda: _zeros(tuple(agent.metric_names) + ("updates",)))

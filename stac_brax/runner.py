@@ -134,7 +134,7 @@ def _run_axes(cfg: Config):
     past total_steps) real branches instead of selects that would run both.
     """
     return LoopState(env_state=0, buffer=0, train=0, hparams=0, key=0, env_steps=None,
-                     beta_control=0 if cfg.beta_is_auto else None)
+                     beta_control=0 if cfg.beta_is_auto else None, beta_bandit=0 if cfg.beta_is_bandit else None)
 
 
 class BackgroundCompile:
@@ -184,7 +184,7 @@ def compile_run(setup: Setup, devices=None, specs: Optional[list] = None,
     specs = specs if specs is not None else sweep.runs(cfg)
 
     def init_one(k, hparams):
-        return init_loop_state(cfg, env, agent, k).replace(hparams=hparams)
+        return init_loop_state(cfg, env, agent, k, hparams)
 
     chunk_one, evaluate_one = make_chunk(cfg, env, agent), make_evaluate(cfg, eval_env, agent)
     if len(specs) == 1:
@@ -245,9 +245,13 @@ def compile_announced(setup: Setup, announce: bool = True, specs: Optional[list]
     if cfg.algo == "stac":  # its nonzero rate is traced; the baselines' is built into their critics
         fields["dropout"] = cfg.dropout > 0
         fields["beta_auto"] = cfg.beta_is_auto  # a numeric beta is traced; the rule is compiled in
+        if cfg.beta_is_bandit:
+            fields["beta_bandit"] = True
     if not cfg.beta_is_auto:  # the rule's settings matter only where it runs
         for name in ("beta_auto_rate", "beta_auto_max", "beta_auto_window"):
             fields.pop(name)
+    if not cfg.beta_is_bandit:
+        fields.pop("beta_bandit_arms")
     key = compile_cache.program_key(fields, PROGRAM_NEUTRAL_FIELDS)
     if announce:
         last = compile_cache.last_seconds(key)

@@ -168,8 +168,8 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
 
     hparams = STACHyperparams(
         gamma=jnp.asarray(cfg.gamma, jnp.float32),
-        # --beta auto: its start value; the loop then moves it (stac_brax.adaptive_beta).
-        beta=jnp.asarray(cfg.beta_auto_start if cfg.beta_is_auto else cfg.beta, jnp.float32),
+        # --beta auto or bandit: where its rule starts; the loop then moves it (stac_brax.loop).
+        beta=jnp.asarray(cfg.initial_beta, jnp.float32),
         polyak=jnp.asarray(cfg.polyak, jnp.float32),
         target_entropy=jnp.asarray(cfg.target_entropy, jnp.float32),
         critic_lr=jnp.asarray(cfg.critic_lr, jnp.float32),

@@ -488,8 +488,8 @@ def test_auto_beta_moves_within_bounds_is_logged_and_resumes_exactly(auto_progra
     ({"beta_auto_start": 3.0}, "--beta_auto_start must lie in"),
     ({"beta_auto_rate": -0.1}, "--beta_auto_rate"),
     ({"sweep": (("beta", (0.0, 0.5)),)}, "drop beta from --sweep"),
-    ({"beta": "sometimes"}, "a finite number >= 0 or auto"),
-    ({"beta": -1.0}, "a finite number >= 0 or auto"),
+    ({"beta": "sometimes"}, "a finite number >= 0, auto or bandit"),
+    ({"beta": -1.0}, "a finite number >= 0, auto or bandit"),
 ])
 def test_bad_auto_settings_are_refused_in_one_line(changes, message):
     with _pytest.raises(_config.ConfigError, match=message) as err:

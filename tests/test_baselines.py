@@ -13,8 +13,8 @@ from stac_brax import run_io, runner
 from stac_brax.algos import AGENTS
 from stac_brax.algos.common import quantile_huber_loss, soft_bellman_target
 from stac_brax.algos.sac import clipped_target, mse_ensemble_loss
-from stac_brax.algos.topsac import (TOP_ARMS, bandit_draw, bandit_episode_end, bandit_on_episodes, init_bandit,
-                                    top_belief)
+from stac_brax.algos.topsac import TOP_ARMS, top_belief
+from stac_brax.bandit import bandit_draw, bandit_episode_end, bandit_on_episodes, init_bandit
 from stac_brax.algos.tqc import truncated_atoms
 from stac_brax.config import Config, ConfigError, validate
 from stac_brax.replay_buffer import Transition
@@ -173,7 +173,7 @@ class _TOPExpWeights:
 
 
 def test_bandit_update_by_hand():
-    b = init_bandit(jax.random.key(0))
+    b = init_bandit(jax.random.key(0), len(TOP_ARMS))
     b = bandit_episode_end(b, 10.0)  # first episode: feedback 10 - 0, alone in its window, centred to 0
     np.testing.assert_array_equal(b.log_weights, [0.0, 0.0, 0.0])
     assert int(b.num_feedback) == 1 and float(b.prev_return) == 10.0
@@ -190,7 +190,7 @@ def test_bandit_matches_tops_expweights_over_many_episodes():
     rng = np.random.default_rng(0)
     returns, arms = rng.normal(100.0, 30.0, 40), rng.integers(0, 3, 40)
     ref, prev = _TOPExpWeights(), 0.0
-    b = init_bandit(jax.random.key(0))
+    b = init_bandit(jax.random.key(0), len(TOP_ARMS))
     for ret, arm in zip(returns, arms):
         b = bandit_episode_end(b.replace(arm=jnp.asarray(arm, jnp.int32)), float(ret))
         ref.update(arm, float(ret) - prev)  # TOP: feedback = episode_reward - prev_episode_reward
@@ -199,26 +199,26 @@ def test_bandit_matches_tops_expweights_over_many_episodes():
 
 
 def test_bandit_window_keeps_the_last_ten_feedbacks():
-    b = init_bandit(jax.random.key(0))
+    b = init_bandit(jax.random.key(0), len(TOP_ARMS))
     for ret in range(1, 14):  # 13 feedbacks: 1, then ret^2 - (ret - 1)^2 = 2 ret - 1
         b = bandit_episode_end(b, float(ret * ret))
     np.testing.assert_allclose(sorted(np.asarray(b.feedback)), sorted(2.0 * np.arange(4, 14) - 1.0))
 
 
 def test_bandit_arm_choice_follows_its_weights():
-    b = init_bandit(jax.random.key(1)).replace(log_weights=jnp.array([0.0, 8.0, 0.0]))
+    b = init_bandit(jax.random.key(1), len(TOP_ARMS)).replace(log_weights=jnp.array([0.0, 8.0, 0.0]))
     arms = []
     for _ in range(200):  # draws only, so the weights stay fixed
         b = bandit_draw(b)
         arms.append(int(b.arm))
     assert np.mean(np.array(arms) == 1) > 0.97  # softmax([0, 8, 0])[1] = 0.9993
-    b = init_bandit(jax.random.key(2))
+    b = init_bandit(jax.random.key(2), len(TOP_ARMS))
     counts = np.bincount([int((b := bandit_draw(b)).arm) for _ in range(300)], minlength=3)
     assert counts.min() > 60  # equal weights: each arm about a third of the time
 
 
 def test_bandit_on_episodes_uses_only_finished_envs_in_order():
-    b = init_bandit(jax.random.key(0))
+    b = init_bandit(jax.random.key(0), len(TOP_ARMS))
     same = bandit_on_episodes(b, jnp.array([5.0, 6.0]), jnp.array([0.0, 0.0]))
     for x, y in zip(jax.tree_util.tree_leaves(same), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(x, y)

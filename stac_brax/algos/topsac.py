@@ -29,7 +29,6 @@ loop by the agent's ``on_episodes`` hook.
 from __future__ import annotations
 
 import flax.struct
-import jax
 import jax.numpy as jnp
 
 from stac_brax.agent import UPDATE_METRICS
@@ -38,24 +37,10 @@ from stac_brax.algos.common import soft_bellman_target
 from stac_brax.config import NUM_QUANTILES
 from stac_brax.networks import EnsembleCritic
 from stac_brax.agent import TrainState
+from stac_brax.bandit import BanditState, bandit_on_episodes, init_bandit
 
 TOP_ARMS = (-1.0, -0.5, 0.0)  # optimism beta of each arm (Table 4)
-BANDIT_LR = 0.1
-BANDIT_WINDOW = 10
-BANDIT_DECAY = 0.9  # TOP's ExpWeights default: forgets old evidence about an arm
 TOP_METRICS = UPDATE_METRICS + ("beta",)
-
-
-@flax.struct.dataclass
-class BanditState:
-    """TOP's exponential-weights bandit, as arrays (K arms, W = window)."""
-
-    log_weights: jax.Array  # (K,) arm scores l; P(arm) = softmax(l)
-    arm: jax.Array  # int32 (), the arm in use
-    feedback: jax.Array  # (W,) ring buffer of the last W feedbacks
-    num_feedback: jax.Array  # int32 (), feedbacks received (ring index = num_feedback % W)
-    prev_return: jax.Array  # float32 (), the previous finished episode's return (0 before the first)
-    key_data: jax.Array  # uint32 raw PRNG key of the arm draws (raw so checkpoints need no key type)
 
 
 @flax.struct.dataclass
@@ -63,73 +48,6 @@ class TOPTrainState(TrainState):
     """SAC's train state plus the bandit."""
 
     bandit: BanditState = None
-
-
-def init_bandit(key, num_arms: int = len(TOP_ARMS), window: int = BANDIT_WINDOW) -> BanditState:
-    k_arm, k_next = jax.random.split(key)
-    return BanditState(
-        log_weights=jnp.zeros((num_arms,), jnp.float32),
-        arm=jax.random.randint(k_arm, (), 0, num_arms, jnp.int32),  # TOP starts from a random arm
-        feedback=jnp.zeros((window,), jnp.float32),
-        num_feedback=jnp.zeros((), jnp.int32),
-        prev_return=jnp.zeros((), jnp.float32),
-        key_data=_raw(k_next),
-    )
-
-
-def _raw(key):
-    """uint32 key data of a typed or raw PRNG key."""
-    return jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-
-
-def bandit_feedback(b: BanditState, feedback, lr=BANDIT_LR, decay=BANDIT_DECAY) -> BanditState:
-    """One ExpWeights update of the arm in use with a scalar feedback.
-
-    The bandit is non-stationary (the critics and policy change), so the
-    feedback is centred on the mean of the last W feedbacks (itself included)
-    and divided by their std (1 while only one is stored; +1e-4, which TOP
-    leaves out, so that W equal feedbacks do not divide by 0):
-        f = (feedback - mean) / (std + 1e-4),
-        l[arm] <- decay l[arm] + lr f / max(exp(decay l[arm]), 1e-4).
-    """
-    window = b.feedback.shape[0]
-    buf = b.feedback.at[b.num_feedback % window].set(feedback)
-    count = jnp.minimum(b.num_feedback + 1, window)
-    valid = (jnp.arange(window) < count).astype(jnp.float32)
-    mean = jnp.sum(buf * valid) / count
-    std = jnp.sqrt(jnp.sum(jnp.square(buf - mean) * valid) / count)
-    norm = jnp.where(count > 1, std, 1.0)
-    f = (feedback - mean) / (norm + 1e-4)
-    decayed = b.log_weights[b.arm] * decay
-    new_l = decayed + lr * f / jnp.maximum(jnp.exp(decayed), 1e-4)
-    return b.replace(log_weights=b.log_weights.at[b.arm].set(new_l), feedback=buf, num_feedback=b.num_feedback + 1)
-
-
-def bandit_draw(b: BanditState) -> BanditState:
-    """Draws the next arm with probabilities softmax(l)."""
-    key, k_draw = jax.random.split(jax.random.wrap_key_data(b.key_data))
-    arm = jax.random.categorical(k_draw, b.log_weights).astype(jnp.int32)
-    return b.replace(arm=arm, key_data=_raw(key))
-
-
-def bandit_episode_end(b: BanditState, episode_return) -> BanditState:
-    """After a training episode: learn from its return's improvement, then draw beta anew."""
-    b = bandit_draw(bandit_feedback(b, episode_return - b.prev_return))
-    return b.replace(prev_return=jnp.asarray(episode_return, jnp.float32))
-
-
-def bandit_on_episodes(b: BanditState, episode_returns, done) -> BanditState:
-    """Feeds the episodes that ended in this vector step, in env order.
-
-    episode_returns, done: (n,); only entries with done set are used.
-    """
-
-    def one(b, xs):
-        ret, d = xs
-        return jax.lax.cond(d > 0, bandit_episode_end, lambda b, _: b, b, ret), None
-
-    b, _ = jax.lax.scan(one, b, (episode_returns.astype(jnp.float32), done.astype(jnp.float32)))
-    return b
 
 
 def top_belief(z, beta):
@@ -154,7 +72,7 @@ def make_topsac(cfg, obs_size: int, action_size: int):
         return arms[state.bandit.arm]
 
     def init_extra(key, fields):
-        return TOPTrainState(**fields, bandit=init_bandit(key))
+        return TOPTrainState(**fields, bandit=init_bandit(key, len(TOP_ARMS)))
 
     def td_target(state, batch, next_action, next_log_prob, dropout_key, hp):
         next_z = critic.apply(state.target_critic_params, batch.next_obs, next_action,

@@ -1,0 +1,121 @@
+"""--beta bandit: TOP's exponential-weights bandit choosing STAC's beta among arms,
+inside the compiled loop (its bandit itself is tested against TOP's code in
+test_baselines)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stac_brax import bandit, cli, config, loop, report, runner
+from tests.conftest import TINY, snapshot_checkpoint, without_timings
+
+ARMS = (0.0, 0.5, 2.0)
+# Short episodes (50 steps x 4 envs) so that the bandit sees dozens of them in 3000 transitions.
+BANDIT = dataclasses.replace(TINY, beta="bandit", beta_bandit_arms=ARMS, episode_length=50, checkpoint_every=2000)
+
+
+@pytest.fixture(scope="module")
+def bandit_programs():
+    setup = runner.prepare(BANDIT)
+    return setup, runner.compile_run(setup)
+
+
+def test_the_bandit_sets_beta_after_every_episode_logs_it_and_resumes_exactly(bandit_programs, tmp_path):
+    setup, compiled = bandit_programs
+    snapshot = tmp_path / "interrupted"
+    with snapshot_checkpoint(2000, snapshot):
+        full = runner.train(BANDIT, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
+
+    rows = full.rows
+    betas = [row["beta"] for row in rows]
+    assert set(betas) <= set(ARMS)
+    ls = full.loop_state
+    assert float(ls.hparams.beta) == ARMS[int(ls.beta_bandit.arm)] == betas[-1]  # the beta in use is its arm's
+    # 3000 transitions of 4 envs whose episodes last at most 50 steps: 60 episodes or more.
+    assert int(ls.beta_bandit.num_feedback) == rows[-1]["beta_bandit_feedbacks"] >= 60
+    # Fed dozens of episode returns, the scores have moved apart from their equal start.
+    assert np.ptp(np.asarray(ls.beta_bandit.log_weights)) > 0
+
+    resumed = runner.train(BANDIT, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
+    assert without_timings(resumed.rows) == without_timings(rows)
+    for x, y in zip(jax.tree_util.tree_leaves((resumed.loop_state.beta_bandit, resumed.loop_state.hparams)),
+                    jax.tree_util.tree_leaves((ls.beta_bandit, ls.hparams))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    assert full.summary["final_beta"] == betas[-1]
+    written = report.write_report([tmp_path / "full"], tmp_path / "report")
+    assert tmp_path / "report" / f"beta_{BANDIT.env}.png" in written
+
+
+def test_every_finished_episode_feeds_the_bandit_once(bandit_programs):
+    """Warm-up episodes included, as in TOP, which feeds its bandit after every episode."""
+    setup, compiled = bandit_programs
+    ls = compiled.init(jax.random.key(0), setup.agent.hparams)
+    assert float(ls.hparams.beta) == ARMS[int(ls.beta_bandit.arm)]  # from the start
+    total = 0.0
+    for _ in range(4):  # 800 transitions: the warm-up's 500 and 300 of training
+        before = int(ls.beta_bandit.num_feedback)
+        ls, metrics = compiled.chunk(ls)
+        assert float(metrics["beta_bandit_feedbacks"]) - before == float(metrics["episodes"])
+        assert float(metrics["beta"]) == float(ls.hparams.beta) == ARMS[int(ls.beta_bandit.arm)]
+        total += float(metrics["episodes"])
+    assert total >= 16
+
+
+def test_the_loop_feeds_its_bandit_the_episodes_of_each_vector_step_in_env_order(bandit_programs):
+    """One vector step's bandit update equals TOP's per-episode update, episode by episode."""
+    setup, _ = bandit_programs
+    cfg = setup.cfg
+    ls = loop.init_loop_state(cfg, setup.env, setup.agent, jax.random.key(3))
+    returns = jnp.array([5.0, -2.0, 7.0, 1.0])
+    done = jnp.array([1.0, 0.0, 1.0, 1.0])
+    fed = bandit.bandit_on_episodes(ls.beta_bandit, returns, done)
+    by_hand = ls.beta_bandit
+    for r, d in zip(returns, done):
+        if d:
+            by_hand = bandit.bandit_episode_end(by_hand, r)
+    for x, y in zip(jax.tree_util.tree_leaves(fed), jax.tree_util.tree_leaves(by_hand)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert int(fed.num_feedback) == 3 and float(fed.prev_return) == 1.0
+
+
+def test_the_bandit_draws_its_own_key_and_leaves_the_runs_other_draws_alone(bandit_programs):
+    setup, _ = bandit_programs
+    fixed = dataclasses.replace(setup.cfg, beta=0.5)
+    key = jax.random.key(11)
+    with_bandit = loop.init_loop_state(setup.cfg, setup.env, setup.agent, key)
+    without = loop.init_loop_state(fixed, setup.env, setup.agent, key)
+    assert without.beta_bandit is None
+    for x, y in zip(jax.tree_util.tree_leaves((with_bandit.train, with_bandit.env_state, with_bandit.key)),
+                    jax.tree_util.tree_leaves((without.train, without.env_state, without.key))):
+        np.testing.assert_array_equal(np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
+            x.dtype, jax.dtypes.prng_key) else x), np.asarray(jax.random.key_data(y) if jax.dtypes.issubdtype(
+            y.dtype, jax.dtypes.prng_key) else y))
+    # Seeds start from arms of their own draws.
+    arms = {int(loop.init_loop_state(setup.cfg, setup.env, setup.agent, jax.random.key(s)).beta_bandit.arm)
+            for s in range(12)}
+    assert len(arms) > 1
+
+
+def test_the_cli_takes_bandit_and_its_arms():
+    args = vars(cli.build_parser().parse_args(["--beta", "bandit", "--beta_bandit_arms", "0,0.5,1"]))
+    assert args["beta"] == "bandit" and args["beta_bandit_arms"] == (0.0, 0.5, 1.0)
+    cfg = dataclasses.replace(BANDIT, beta_bandit_arms=(0.0, 0.5, 1.0))
+    assert config.Config.from_dict(cfg.to_dict()) == cfg  # config.json round trip keeps a tuple
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"algo": "sac"}, "--algo sac has no beta"),
+    ({"loop": "python"}, "needs --loop fused"),
+    ({"sweep": (("beta", (0.0, 0.5)),)}, "drop beta from --sweep"),
+    ({"beta_bandit_arms": (0.5,)}, "two or more finite numbers >= 0"),
+    ({"beta_bandit_arms": (0.0, -1.0)}, "two or more finite numbers >= 0"),
+    ({"beta_bandit_arms": (0.0, float("nan"))}, "two or more finite numbers >= 0"),
+])
+def test_bad_bandit_settings_are_refused_in_one_line(changes, message):
+    with pytest.raises(config.ConfigError, match=message) as err:
+        config.validate(dataclasses.replace(BANDIT, **changes).resolved(action_size=1))
+    assert "\n" not in str(err.value)
