@@ -99,9 +99,13 @@ def beta_metrics(ls: LoopState) -> dict:
     return {name: jnp.asarray(v, jnp.float32) for name, v in zip(BETA_METRICS, values)}
 
 
-def bandit_metrics(ls: LoopState) -> dict:
-    """--beta bandit's state as metrics: current beta and the episodes it has been fed so far."""
+def bandit_metrics(cfg, ls: LoopState) -> dict:
+    """--beta bandit's state as metrics: current beta, the beta expected under its arm
+    probabilities (what it has come to prefer; beta itself jumps between arms) and the
+    episodes it has been fed so far."""
+    probs = jax.nn.softmax(ls.beta_bandit.log_weights)
     return {"beta": jnp.asarray(ls.hparams.beta, jnp.float32),
+            "beta_expected": jnp.sum(probs * jnp.asarray(cfg.beta_bandit_arms, jnp.float32)),
             "beta_bandit_feedbacks": ls.beta_bandit.num_feedback.astype(jnp.float32)}
 
 
@@ -229,7 +233,7 @@ def make_chunk(cfg, env, agent: Agent):
         if auto:
             metrics.update(beta_metrics(ls))
         if cfg.beta_is_bandit:
-            metrics.update(bandit_metrics(ls))
+            metrics.update(bandit_metrics(cfg, ls))
         return ls, metrics
 
     return chunk

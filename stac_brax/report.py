@@ -17,7 +17,8 @@ Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
                                  gym:Humanoid-v4 -> gym_Humanoid-v4)
   value_error_<env>.png          value-estimation error (critic mu minus realised soft return)
   beta_<env>.png                 beta over training, for the settings that log it (STAC's --beta auto,
-                                 TOP-SAC's optimism)
+                                 TOP-SAC's optimism; for --beta bandit the beta its arm probabilities
+                                 expect)
 One row per env, one column per setting. With ``--paper`` the tables also get
 the paper's own figures (Tables 1-2, stac_brax/paper_results.py) in a column
 "<ALGO> (paper)" beside each algorithm of the report, for the paper's tasks.
@@ -179,17 +180,19 @@ def curves(runs: list, metric: str) -> tuple:
     return np.asarray(shared), values.mean(axis=0), values.std(axis=0)
 
 
-def plot_cells(by_setting: dict, metric: str, path: Path, title: str, ylabel: str) -> None:
-    """One line per setting: the mean over its seeds with a shaded +-std band."""
+def plot_cells(by_setting: dict, metric, path: Path, title: str, ylabel: str) -> None:
+    """One line per setting: the mean over its seeds with a shaded +-std band.
+
+    ``metric``: the metrics.csv column, or a dict of one per setting label."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.5, 4.2))
     ax = fig.subplots()
     for label, runs in sorted(by_setting.items()):
-        steps, mean, std = curves(runs, metric)
+        steps, mean, std = curves(runs, metric[label] if isinstance(metric, dict) else metric)
         line, = ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
-    if metric.startswith("value_error"):
+    if metric == "value_error":
         ax.axhline(0.0, color="black", linewidth=0.8)
     ax.set_xlabel("transitions")
     ax.set_ylabel(ylabel)
@@ -289,7 +292,12 @@ def write_report(paths, out: Path, paper: bool = False) -> list:
                         if all(run.rows and "beta" in run.rows[0] for run in runs)}
         if logging_beta:
             path = out / f"beta_{file_stem(env)}.png"
-            plot_cells(logging_beta, "beta", path, f"{env}: beta over training", "beta")
+            # --beta bandit's beta jumps between arms; the beta its arm probabilities expect is its trend.
+            column = {label: "beta_expected" if "beta_expected" in runs[0].rows[0] else "beta"
+                      for label, runs in logging_beta.items()}
+            title = f"{env}: beta over training" + (" (bandit: expected beta)" if "beta_expected" in
+                                                    column.values() else "")
+            plot_cells(logging_beta, column, path, title, "beta")
             written.append(path)
     if paper and plot_summary(cells, out / "summary_normalised.png"):
         written.append(out / "summary_normalised.png")

@@ -38,6 +38,9 @@ def test_the_bandit_sets_beta_after_every_episode_logs_it_and_resumes_exactly(ba
     assert int(ls.beta_bandit.num_feedback) == rows[-1]["beta_bandit_feedbacks"] >= 60
     # Fed dozens of episode returns, the scores have moved apart from their equal start.
     assert np.ptp(np.asarray(ls.beta_bandit.log_weights)) > 0
+    probs = np.exp(np.asarray(ls.beta_bandit.log_weights, np.float64))
+    expected = float(np.dot(probs / probs.sum(), ARMS))
+    assert abs(rows[-1]["beta_expected"] - expected) < 1e-5 and min(ARMS) < expected < max(ARMS)
 
     resumed = runner.train(BANDIT, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
     assert without_timings(resumed.rows) == without_timings(rows)
