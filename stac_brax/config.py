@@ -285,7 +285,7 @@ def _check_beta(cfg: Config) -> None:
         raise ConfigError(f"--beta {cfg.beta} needs --loop fused")
     if cfg.shard_envs:
         raise ConfigError(f"--beta {cfg.beta} learns one beta from all the run's envs: drop --shard_envs")
-    if any(name == "beta" for name, _ in cfg.sweep):
+    if any(str(spec).partition("=")[0].strip() == "beta" for spec in cfg.sweep):  # "NAME=V1,V2,..."
         raise ConfigError(f"--beta {cfg.beta} learns beta: drop beta from --sweep")
     if cfg.beta_is_bandit:
         arms = cfg.beta_bandit_arms

@@ -37,6 +37,9 @@ from stac_brax.replay_buffer import ReplayBuffer, Transition
 from stac_brax.agent import Agent
 
 
+BANDIT_KEY_TAG = 0x62616E64  # --beta bandit's key: fold_in(run key, this) ("band")
+
+
 @flax.struct.dataclass
 class LoopState:
     """The whole state of a training run, a pytree (vmappable over seeds)."""
@@ -63,8 +66,9 @@ def init_loop_state(cfg, env, agent: Agent, key, hparams=None) -> LoopState:
                                 episode_fields=cfg.beta_is_auto)
     hparams, beta_bandit = agent.hparams if hparams is None else hparams, None
     if cfg.beta_is_bandit:
-        # A key of its own, folded in, so that the other draws stay those of a run without it.
-        beta_bandit = bandit.init_bandit(jax.random.fold_in(key, 1), len(cfg.beta_bandit_arms))
+        # Folded in, so that the other draws stay those of a run without it; with a tag far from
+        # small integers, since fold_in(key, i) equals split(key, n)[i] under partitionable threefry.
+        beta_bandit = bandit.init_bandit(jax.random.fold_in(key, BANDIT_KEY_TAG), len(cfg.beta_bandit_arms))
         hparams = hparams.replace(beta=bandit_beta(cfg, beta_bandit))
     return LoopState(
         env_state=env_state,

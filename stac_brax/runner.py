@@ -633,8 +633,10 @@ def _return_summary(rows: list[dict]) -> dict:
         return {"final_eval_return": None, "final_eval_return_std": None, "mean_eval_return": None}
     summary = {"final_eval_return": rows[-1]["eval_return"], "final_eval_return_std": rows[-1]["eval_return_std"],
                "mean_eval_return": float(np.mean([r["eval_return"] for r in rows]))}
-    if "beta" in rows[-1]:  # a learned beta (--beta auto; TOP-SAC's optimism)
+    if "beta" in rows[-1]:  # a learned beta (--beta auto or bandit; TOP-SAC's optimism)
         summary["final_beta"] = rows[-1]["beta"]
+    if "beta_expected" in rows[-1]:  # --beta bandit: the beta its arm probabilities expect
+        summary["final_beta_expected"] = rows[-1]["beta_expected"]
     return summary
 
 

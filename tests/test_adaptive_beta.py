@@ -487,7 +487,7 @@ def test_auto_beta_moves_within_bounds_is_logged_and_resumes_exactly(auto_progra
     ({"beta_auto_window": 2000, "buffer_size": 1000}, "raise --buffer_size"),
     ({"beta_auto_start": 3.0}, "--beta_auto_start must lie in"),
     ({"beta_auto_rate": -0.1}, "--beta_auto_rate"),
-    ({"sweep": (("beta", (0.0, 0.5)),)}, "drop beta from --sweep"),
+    ({"sweep": ("beta=0,0.5",)}, "drop beta from --sweep"),
     ({"beta": "sometimes"}, "a finite number >= 0, auto or bandit"),
     ({"beta": -1.0}, "a finite number >= 0, auto or bandit"),
 ])
@@ -495,3 +495,7 @@ def test_bad_auto_settings_are_refused_in_one_line(changes, message):
     with _pytest.raises(_config.ConfigError, match=message) as err:
         _config.validate(_dataclasses.replace(AUTO, **changes).resolved(action_size=1))
     assert "\n" not in str(err.value)
+
+
+def test_auto_beta_takes_a_sweep_over_other_flags():
+    _config.validate(_dataclasses.replace(AUTO, sweep=("dropout=0,0.01",)).resolved(action_size=1))

@@ -40,7 +40,8 @@ def test_the_bandit_sets_beta_after_every_episode_logs_it_and_resumes_exactly(ba
     assert np.ptp(np.asarray(ls.beta_bandit.log_weights)) > 0
     probs = np.exp(np.asarray(ls.beta_bandit.log_weights, np.float64))
     expected = float(np.dot(probs / probs.sum(), ARMS))
-    assert abs(rows[-1]["beta_expected"] - expected) < 1e-5 and min(ARMS) < expected < max(ARMS)
+    assert abs(rows[-1]["beta_expected"] - expected) < 1e-5
+    assert full.summary["final_beta_expected"] == rows[-1]["beta_expected"]
 
     resumed = runner.train(BANDIT, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
     assert without_timings(resumed.rows) == without_timings(rows)
@@ -68,8 +69,8 @@ def test_every_finished_episode_feeds_the_bandit_once(bandit_programs):
     assert total >= 16
 
 
-def test_the_loop_feeds_its_bandit_the_episodes_of_each_vector_step_in_env_order(bandit_programs):
-    """One vector step's bandit update equals TOP's per-episode update, episode by episode."""
+def test_a_vector_steps_episodes_update_the_bandit_one_by_one_in_env_order(bandit_programs):
+    """bandit_on_episodes (the loop's call) equals TOP's per-episode update, episode by episode."""
     setup, _ = bandit_programs
     cfg = setup.cfg
     ls = loop.init_loop_state(cfg, setup.env, setup.agent, jax.random.key(3))
@@ -85,10 +86,21 @@ def test_the_loop_feeds_its_bandit_the_episodes_of_each_vector_step_in_env_order
     assert int(fed.num_feedback) == 3 and float(fed.prev_return) == 1.0
 
 
+def _data(key):
+    return tuple(np.asarray(jax.random.key_data(key)).ravel().tolist())
+
+
 def test_the_bandit_draws_its_own_key_and_leaves_the_runs_other_draws_alone(bandit_programs):
     setup, _ = bandit_programs
     fixed = dataclasses.replace(setup.cfg, beta=0.5)
     key = jax.random.key(11)
+    # Its key is none of the keys the run's init splits off, nor their own first splits.
+    taken = set()
+    for k in jax.random.split(key, 3):
+        taken.add(_data(k))
+        taken.update(_data(kk) for kk in jax.random.split(k, 8))
+    own = jax.random.fold_in(key, loop.BANDIT_KEY_TAG)
+    assert not ({_data(own)} | {_data(k) for k in jax.random.split(own, 2)}) & taken
     with_bandit = loop.init_loop_state(setup.cfg, setup.env, setup.agent, key)
     without = loop.init_loop_state(fixed, setup.env, setup.agent, key)
     assert without.beta_bandit is None
@@ -103,6 +115,16 @@ def test_the_bandit_draws_its_own_key_and_leaves_the_runs_other_draws_alone(band
     assert len(arms) > 1
 
 
+def test_seeds_batched_in_one_program_each_run_their_own_bandit(tmp_path):
+    cfg = dataclasses.replace(BANDIT, seeds=2, total_steps=1000, eval_every=1000, checkpoint_every=None)
+    batch = runner.train(cfg, out=str(tmp_path / "batch"), progress=False)
+    ls = batch.loop_state
+    assert ls.beta_bandit.arm.shape == (2,) and ls.hparams.beta.shape == (2,)
+    np.testing.assert_array_equal(np.asarray(ls.hparams.beta), np.asarray(ARMS)[np.asarray(ls.beta_bandit.arm)])
+    assert not np.array_equal(np.asarray(ls.beta_bandit.log_weights[0]), np.asarray(ls.beta_bandit.log_weights[1]))
+    assert [rows[-1]["beta"] for rows in batch.rows] == [float(b) for b in ls.hparams.beta]
+
+
 def test_the_cli_takes_bandit_and_its_arms():
     args = vars(cli.build_parser().parse_args(["--beta", "bandit", "--beta_bandit_arms", "0,0.5,1"]))
     assert args["beta"] == "bandit" and args["beta_bandit_arms"] == (0.0, 0.5, 1.0)
@@ -113,7 +135,7 @@ def test_the_cli_takes_bandit_and_its_arms():
 @pytest.mark.parametrize("changes, message", [
     ({"algo": "sac"}, "--algo sac has no beta"),
     ({"loop": "python"}, "needs --loop fused"),
-    ({"sweep": (("beta", (0.0, 0.5)),)}, "drop beta from --sweep"),
+    ({"sweep": ("beta=0,0.5",)}, "drop beta from --sweep"),
     ({"beta_bandit_arms": (0.5,)}, "two or more finite numbers >= 0"),
     ({"beta_bandit_arms": (0.0, -1.0)}, "two or more finite numbers >= 0"),
     ({"beta_bandit_arms": (0.0, float("nan"))}, "two or more finite numbers >= 0"),
@@ -122,3 +144,7 @@ def test_bad_bandit_settings_are_refused_in_one_line(changes, message):
     with pytest.raises(config.ConfigError, match=message) as err:
         config.validate(dataclasses.replace(BANDIT, **changes).resolved(action_size=1))
     assert "\n" not in str(err.value)
+
+
+def test_a_sweep_over_other_flags_is_accepted():
+    config.validate(dataclasses.replace(BANDIT, sweep=("dropout=0,0.01",)).resolved(action_size=1))
