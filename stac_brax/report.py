@@ -295,9 +295,8 @@ def write_report(paths, out: Path, paper: bool = False) -> list:
             # --beta bandit's beta jumps between arms; the beta its arm probabilities expect is its trend.
             column = {label: "beta_expected" if "beta_expected" in runs[0].rows[0] else "beta"
                       for label, runs in logging_beta.items()}
-            title = f"{env}: beta over training" + (" (bandit: expected beta)" if "beta_expected" in
-                                                    column.values() else "")
-            plot_cells(logging_beta, column, path, title, "beta")
+            ylabel = "beta (bandit: expected beta)" if "beta_expected" in column.values() else "beta"
+            plot_cells(logging_beta, column, path, f"{env}: beta over training", ylabel)
             written.append(path)
     if paper and plot_summary(cells, out / "summary_normalised.png"):
         written.append(out / "summary_normalised.png")
