@@ -206,17 +206,14 @@ def make_chunk(cfg, env, agent: Agent):
         if agent.on_episodes is not None:
             # E.g. TOP's bandit: learns from the returns of the episodes that just ended.
             train = agent.on_episodes(train, env_state.info["last_return"], env_state.done)
-        hparams = ls.hparams
-        if cfg.beta_is_bandit:  # the next vector step acts and updates with the newly drawn arm's beta
-            beta_bandit = bandit.bandit_on_episodes(ls.beta_bandit, env_state.info["last_return"], env_state.done)
-            hparams = hparams.replace(beta=bandit_beta(cfg, beta_bandit))
         stats = dict(update_sums)
         stats["updates"] = jnp.where(do_update, updates_per_step, 0).astype(jnp.float32)
         stats.update(episode_sums(env_state))
-        new_ls = ls.replace(env_state=env_state, buffer=buffer, train=train, key=key, env_steps=env_steps,
-                            hparams=hparams)
-        if cfg.beta_is_bandit:
-            new_ls = new_ls.replace(beta_bandit=beta_bandit)
+        new_ls = ls.replace(env_state=env_state, buffer=buffer, train=train, key=key, env_steps=env_steps)
+        if cfg.beta_is_bandit:  # the next vector step acts and updates with the newly drawn arm's beta
+            beta_bandit = bandit.bandit_on_episodes(ls.beta_bandit, env_state.info["last_return"], env_state.done)
+            new_ls = new_ls.replace(beta_bandit=beta_bandit,
+                                    hparams=ls.hparams.replace(beta=bandit_beta(cfg, beta_bandit)))
         if auto:
             control, beta, _ = adaptive_beta.adapt(ls.beta_control, ls.hparams.beta, buffer, train, agent,
                                                    ls.hparams, env_steps, k_adapt[0], rule)

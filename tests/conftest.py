@@ -69,6 +69,14 @@ def tiny_run(tiny_setup, tiny_compiled, tmp_path_factory):
     return runner.train(TINY, out=str(out), progress=False, setup=tiny_setup, compiled=tiny_compiled)
 
 
+def compiled_programs(cfg):
+    """``(setup, compiled)`` of ``cfg``, for a module fixture that shares them across its tests."""
+    from stac_brax import runner
+
+    setup = runner.prepare(cfg)
+    return setup, runner.compile_run(setup)
+
+
 def without_timings(rows):
     """Metrics rows minus the wall-clock columns, which legitimately differ between runs."""
     return [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]

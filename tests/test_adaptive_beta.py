@@ -436,6 +436,7 @@ from stac_brax import report as _report
 from stac_brax import runner as _runner
 from tests.conftest import TINY as _TINY
 from tests.conftest import snapshot_checkpoint as _snapshot_checkpoint
+from tests.conftest import compiled_programs as _compiled_programs
 from tests.conftest import without_timings as _without_timings
 
 # A window of 100 vector steps: adjustments at 1000, 2000 and 3000 transitions.
@@ -444,8 +445,7 @@ AUTO = _dataclasses.replace(_TINY, beta="auto", beta_auto_window=400, checkpoint
 
 @_pytest.fixture(scope="module")
 def auto_programs():
-    setup = _runner.prepare(AUTO)
-    return setup, _runner.compile_run(setup)
+    return _compiled_programs(AUTO)
 
 
 def test_auto_beta_moves_within_bounds_is_logged_and_resumes_exactly(auto_programs, tmp_path):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from stac_brax import bandit, cli, config, loop, report, runner
-from tests.conftest import TINY, snapshot_checkpoint, without_timings
+from tests.conftest import TINY, compiled_programs, snapshot_checkpoint, without_timings
 
 ARMS = (0.0, 0.5, 2.0)
 # Short episodes (50 steps x 4 envs) so that the bandit sees dozens of them in 3000 transitions.
@@ -19,8 +19,7 @@ BANDIT = dataclasses.replace(TINY, beta="bandit", beta_bandit_arms=ARMS, episode
 
 @pytest.fixture(scope="module")
 def bandit_programs():
-    setup = runner.prepare(BANDIT)
-    return setup, runner.compile_run(setup)
+    return compiled_programs(BANDIT)
 
 
 def test_the_bandit_sets_beta_after_every_episode_logs_it_and_resumes_exactly(bandit_programs, tmp_path):
