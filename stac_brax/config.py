@@ -271,14 +271,23 @@ def _is_beta(x) -> bool:
     return not isinstance(x, bool) and isinstance(x, (int, float)) and x >= 0 and math.isfinite(x)
 
 
+# Each adaptive-beta rule's own flags; set away from their defaults under another --beta they would do nothing.
+BETA_RULE_OPTIONS = {"auto": ("beta_auto_start", "beta_auto_rate", "beta_auto_max", "beta_auto_window"),
+                     "bandit": ("beta_bandit_arms",)}
+
+
 def _check_beta(cfg: Config) -> None:
     """--beta: a finite number >= 0, or 'auto' / 'bandit' for STAC with its rule's settings in range."""
-    if not isinstance(cfg.beta, str):
-        if not _is_beta(cfg.beta):
-            raise ConfigError(f"--beta must be a finite number >= 0, auto or bandit, got {cfg.beta!r}")
-        return
-    if cfg.beta not in BETA_RULES:
+    if not (cfg.beta in BETA_RULES if isinstance(cfg.beta, str) else _is_beta(cfg.beta)):
         raise ConfigError(f"--beta must be a finite number >= 0, auto or bandit, got {cfg.beta!r}")
+    defaults = {f.name: f.default for f in dataclasses.fields(Config)}
+    for rule, names in BETA_RULE_OPTIONS.items():
+        unused = [name for name in names if cfg.beta != rule and getattr(cfg, name) != defaults[name]]
+        if unused:
+            raise ConfigError(f"--{unused[0]} is a setting of --beta {rule}, but --beta is {cfg.beta}; "
+                              f"add --beta {rule} or drop --{unused[0]}")
+    if not isinstance(cfg.beta, str):
+        return
     if cfg.algo != "stac":
         raise ConfigError(f"--beta {cfg.beta} is STAC's adaptive pessimism; --algo {cfg.algo} has no beta")
     if cfg.loop != "fused":

@@ -54,6 +54,9 @@ def run_cli(*args, timeout=600):
         (["--sweep", "lr=0.1,0.2"], "--sweep lr: not sweepable"),
         (["--sweep", "dropout=0,2"], "--dropout must be in [0, 1)"),
         (["--loop", "jit"], "unknown loop 'jit'"),
+        (["--beta_bandit_arms", "0,1"], "--beta_bandit_arms is a setting of --beta bandit, but --beta is"),
+        (["--beta", "bandit", "--beta_auto_rate", "0.02"], "--beta_auto_rate is a setting of --beta auto, but --beta "
+                                                           "is bandit"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys):
