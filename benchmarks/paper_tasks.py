@@ -10,9 +10,11 @@ Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
 program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
 16 envs, UTD 1, an evaluation every ``eval_every`` transitions. Batches go
 through a queue, one pinned to each core, XLA single-threaded, at ``--nice``
-(benchmarks/pinned.py); a batch runs on a single core, rather than as
-``--workers 2``, because five seeds split 3 + 2 would leave one core idle for
-the last part of each batch. A batch with a ``summary.json`` is done and
+(benchmarks/pinned.py). By default a batch runs on a single core, because five
+seeds split 3 + 2 would leave one core idle for the last part of each batch;
+``--workers 2`` runs one batch at a time over both cores instead (``train.py
+--workers 2``), which ends a batch in about 60% of the time where a batch
+must finish before the machine is gone (its resume state with it). A batch with a ``summary.json`` is done and
 skipped; one with a resume state continues with ``--resume``; one that another
 live process is writing is skipped. Stop the command at any time (its batches
 keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
@@ -93,14 +95,16 @@ class Batch:
         tag = f"-{self.tag}" if self.tag else ""
         return Path(out) / f"{self.task.name}-{self.algo}{tag}-{self.task.total_steps // 1000}k"
 
-    def command(self, directory: Path) -> list:
-        """The train.py command of the batch, or its resume if it left a resume state."""
-        if run_io.existing_resume_path(directory / run_io.RESUME_FILE):
+    def command(self, directory: Path, workers: int = 1) -> list:
+        """The train.py command of the batch over ``workers`` processes, or its resume if it left a
+        resume state (a resume keeps the split the batch started with)."""
+        if has_resume_state(directory):
             return [sys.executable, ROOT / "train.py", "--resume", directory, "--no_progress"]
         task = self.task
         return [sys.executable, ROOT / "train.py", "--env", task.env, "--algo", self.algo, *self.flags,
                 "--seeds", str(SEEDS), "--num_envs", "16", "--total_steps", str(task.total_steps),
                 "--buffer_size", str(task.total_steps), "--eval_every", str(task.eval_every),
+                *(["--workers", str(workers)] if workers > 1 else []),
                 "--out", directory, "--overwrite", "--no_progress"]
 
 
@@ -113,6 +117,12 @@ BANDIT_STUDY = tuple(Batch(task, "stac", ("--beta", "bandit"), "beta_bandit")
 STUDIES = {"campaign": CAMPAIGN, "beta": BETA_STUDY, "bandit": BANDIT_STUDY}
 
 
+def has_resume_state(directory: Path) -> bool:
+    """Whether the batch left a resume state: one process's, or its ``--workers`` processes'."""
+    return bool(run_io.existing_resume_path(directory / run_io.RESUME_FILE)
+                or run_io.has_worker_resume_files(directory))
+
+
 def state(directory: Path) -> str:
     """``done``, ``running`` (another live process writes it), ``resumable``, ``started`` (metrics,
     no resume state: it restarts) or ``new``."""
@@ -122,7 +132,7 @@ def state(directory: Path) -> str:
         run_io.check_not_locked(directory, "")
     except ConfigError:
         return "running"
-    if run_io.existing_resume_path(directory / run_io.RESUME_FILE):
+    if has_resume_state(directory):
         return "resumable"
     return "started" if any(directory.glob("seed*/metrics.csv")) else "new"
 
@@ -172,7 +182,11 @@ def main():
     p.add_argument("--study", choices=list(STUDIES), default="campaign",
                    help="which batches: the paper's STAC and SAC (campaign), the adaptive-beta study (beta) or "
                         "its bandit rule (bandit)")
-    p.add_argument("--cores", type=int, default=len(usable_cores()), help="batches at a time, one per core")
+    p.add_argument("--cores", type=int, default=len(usable_cores()),
+                   help="cores to use: one batch per core, or per --workers cores")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes per new batch, each pinned to its own core (train.py --workers); "
+                        "a batch then ends sooner, with a core idle for the last part of it")
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "runs"))
     p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
@@ -191,10 +205,16 @@ def main():
         if now in ("done", "running"):
             print(f"{d.name}: {now}, skipped", flush=True)
             continue
-        jobs.append((batch.command(d), Path(args.logs) / f"{d.name}.log"))
+        jobs.append((batch.command(d, args.workers), Path(args.logs) / f"{d.name}.log"))
     if jobs and (why := trainer_import_error(ROOT)):
         raise SystemExit(why)
-    codes = launch_all(jobs, usable_cores()[:args.cores], args.nice)
+    cores = usable_cores()[:args.cores]
+    if not 1 <= args.workers <= len(cores):
+        raise SystemExit(f"--workers must be between 1 and the {len(cores)} cores to use, got {args.workers}")
+    # A batch over workers is given its cores together; train.py pins each worker to one of them.
+    slots = [",".join(map(str, cores[i:i + args.workers]))
+             for i in range(0, len(cores) - args.workers + 1, args.workers)]
+    codes = launch_all(jobs, slots, args.nice)
     print(status_table(batches, out))
     sys.exit(1 if any(codes.values()) else 0)
 

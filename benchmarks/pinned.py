@@ -38,7 +38,10 @@ def trainer_import_error(root: Path) -> Optional[str]:
 
 
 def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) -> dict:
-    """Runs ``(command, log path)`` jobs, one per core of ``cores`` at a time, each pinned to its core.
+    """Runs ``(command, log path)`` jobs, one per entry of ``cores`` at a time, each pinned to it.
+
+    ``cores``: core ids, or core lists as ``taskset -c`` takes them (``"0,1"``) for a job that
+    spreads over several cores.
 
     Output of each job is appended to its log. Returns ``{log path: exit code}``; a failed job
     is reported on one line and the queue goes on.

@@ -58,6 +58,14 @@ def test_batch_commands_parse_to_five_seeds_at_the_task_budget(tmp_path):
     d.mkdir()
     (d / run_io.RESUME_FILE).write_bytes(b"")
     assert [str(c) for c in walker.command(d)[2:]] == ["--resume", str(d), "--no_progress"]
+    assert [str(c) for c in walker.command(d, workers=2)[2:]] == ["--resume", str(d), "--no_progress"]
+    d = paper_tasks.CAMPAIGN[2].run_dir(tmp_path)
+    args = build_parser().parse_args([str(c) for c in paper_tasks.CAMPAIGN[2].command(d, workers=2)[2:]])
+    assert (args.workers, args.seeds, args.out) == ("2", 5, str(d))
+    d.mkdir()
+    (d / f"worker1.{run_io.RESUME_FILE}").write_bytes(b"")  # a --workers batch resumes with its own split
+    assert paper_tasks.state(d) == "resumable"
+    assert [str(c) for c in paper_tasks.CAMPAIGN[2].command(d, workers=2)[2:]] == ["--resume", str(d), "--no_progress"]
 
 
 def test_state_and_progress_read_the_batch_files(tmp_path):
@@ -89,6 +97,12 @@ def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
     codes = pinned.launch_all(jobs, pinned.usable_cores()[:1], nice=5, poll_seconds=0.05)
     assert codes == {str(tmp_path / "job0.log"): 0, str(tmp_path / "job1.log"): 3, str(tmp_path / "job2.log"): 0}
     assert (tmp_path / "job2.log").read_text().strip() == pinned.SINGLE_THREAD
+    # a slot of several cores, as paper_tasks --workers gives a batch
+    cores = ",".join(map(str, pinned.usable_cores()))
+    job = [sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"]
+    assert pinned.launch_all([(job, tmp_path / "both.log")], [cores], nice=5, poll_seconds=0.05) == {
+        str(tmp_path / "both.log"): 0}
+    assert (tmp_path / "both.log").read_text().strip() == str(pinned.usable_cores())
 
 
 def test_the_import_check_finds_a_checkout_whose_trainer_does_not_import(tmp_path):
