@@ -11,11 +11,11 @@ program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
 16 envs, UTD 1, an evaluation every ``eval_every`` transitions. Batches go
 through a queue, one pinned to each core, XLA single-threaded, at ``--nice``
 (benchmarks/pinned.py). By default a batch runs on a single core, because five
-seeds split 3 + 2 would leave one core idle for the last part of each batch;
+seeds split 3 + 2 would leave one core idle for the last part of each batch.
 ``--workers 2`` runs one batch at a time over both cores instead (``train.py
---workers 2``), which ends a batch in about 60% of the time where a batch
-must finish before the machine is gone (its resume state with it). A batch with a ``summary.json`` is done and
-skipped; one with a resume state continues with ``--resume``; one that another
+--workers 2``), which ends a batch in about 60% of the time: for a batch that
+must finish before its machine, and the resume state on it, is gone. A batch
+with a ``summary.json`` is done and skipped; one with a resume state continues with ``--resume``; one that another
 live process is writing is skipped. Stop the command at any time (its batches
 keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
 again to continue.
