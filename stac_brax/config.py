@@ -175,6 +175,13 @@ class Config:
             return self.beta_auto_start
         return self.beta_bandit_arms[0] if self.beta_is_bandit else self.beta
 
+    def with_fixed_beta(self) -> "Config":
+        """This config with beta fixed at :attr:`initial_beta` and the rules' own settings at their
+        defaults: for what reads no learned beta (evaluation), which a rule's state would not fit."""
+        defaults = {f.name: f.default for f in dataclasses.fields(Config)
+                    if f.name in sum(BETA_RULE_OPTIONS.values(), ())}
+        return dataclasses.replace(self, beta=self.initial_beta, **defaults)
+
     @property
     def steps_per_chunk(self) -> int:
         """Vector steps in one compiled chunk."""

@@ -105,8 +105,8 @@ def load_run(run_dir: Path, episodes: Optional[int] = None, deterministic: bool 
     # Neither the replay buffer nor the training envs exist here; shrinking them
     # keeps prepare()'s free-memory check from refusing a big run on a small machine.
     # Evaluation reads no beta: a learned one (--beta auto or bandit), which needs a buffer, is set aside.
-    cfg = dataclasses.replace(cfg, eval_episodes=cfg.eval_episodes if episodes is None else episodes,
-                              eval_deterministic=deterministic, buffer_size=1, num_envs=1, beta=cfg.initial_beta)
+    cfg = dataclasses.replace(cfg.with_fixed_beta(), eval_episodes=cfg.eval_episodes if episodes is None else episodes,
+                              eval_deterministic=deterministic, buffer_size=1, num_envs=1)
     try:
         cfg, _, agent, env = runner.prepare(cfg)  # evaluation envs, separate from training envs
     except ConfigError as err:

@@ -497,5 +497,12 @@ def test_bad_auto_settings_are_refused_in_one_line(changes, message):
     assert "\n" not in str(err.value)
 
 
+def test_a_fixed_beta_config_sets_the_rule_settings_aside():
+    # what evaluation loads: the learned beta's start, none of the rule's own settings
+    fixed = _dataclasses.replace(AUTO, beta_auto_start=0.3).with_fixed_beta()
+    assert fixed.beta == 0.3 and fixed.beta_auto_window is None and fixed.beta_auto_start == 0.5
+    _config.validate(fixed.resolved(action_size=1))
+
+
 def test_auto_beta_takes_a_sweep_over_other_flags():
     _config.validate(_dataclasses.replace(AUTO, sweep=("dropout=0,0.01",)).resolved(action_size=1))
