@@ -40,8 +40,8 @@ import numpy as np
 from stac_brax import compile_cache, paper_results, provenance, run_io
 from stac_brax.config import ConfigError
 
-# Config fields that never make two runs different settings.
-_NOT_SETTINGS = {"seed", "seeds", "sweep", "out", "checkpoint_every", "chunk_steps"}
+# Config fields that never make two runs different settings (workers: how a batch's runs were spread over processes).
+_NOT_SETTINGS = {"seed", "seeds", "sweep", "out", "checkpoint_every", "chunk_steps", "workers"}
 
 
 class Run(NamedTuple):

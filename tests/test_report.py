@@ -113,6 +113,13 @@ def test_the_summary_labels_an_algorithm_whose_first_task_lacks_it(tmp_path):
     assert report.plot_summary({}, tmp_path / "none.png") == []
 
 
+def test_runs_spread_over_workers_are_not_a_setting_of_their_own(tmp_path):
+    runs = [make_run(tmp_path / "one", (1, 2), env="hopper", algo="stac", beta=0.5, workers="1"),
+            make_run(tmp_path / "two", (1, 2), env="hopper", algo="stac", beta=0.5, workers="2"),
+            make_run(tmp_path / "auto", (1, 2), env="hopper", algo="stac", beta="auto", workers="2")]
+    assert sorted(report.group_runs(report.find_runs(runs))["hopper"]) == ["STAC beta=0.5", "STAC beta=auto"]
+
+
 def test_figures_of_a_bridge_env_have_portable_file_names(tmp_path):
     run = make_run(tmp_path / "runs" / "idp", (1, 2), env="gym:InvertedDoublePendulum-v4", algo="stac")
     written = {p.name for p in report.write_report([run], tmp_path / "report", paper=True)}
