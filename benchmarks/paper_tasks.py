@@ -15,8 +15,8 @@ seeds split 3 + 2 would leave one core idle for the last part of each batch.
 ``--workers 2`` runs one batch at a time over both cores instead (``train.py
 --workers 2``), which ends a batch in about 60% of the time: for a batch that
 must finish before its machine, and the resume state on it, is gone. A batch
-with a ``summary.json`` is done and skipped; one with a resume state continues with ``--resume``; one that another
-live process is writing is skipped. Stop the command at any time (its batches
+with a ``summary.json`` is done and skipped; one with a resume state continues
+with ``--resume``; one that another live process is writing is skipped. Stop the command at any time (its batches
 keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
 again to continue.
 
@@ -195,6 +195,9 @@ def main():
     batches = [b for b in STUDIES[args.study]
                if (args.only is None or b.task.name in args.only) and b.algo in args.algos]
     out = Path(args.out)
+    cores = usable_cores()[:args.cores]
+    if not 1 <= args.workers <= len(cores):
+        raise SystemExit(f"--workers must be between 1 and the {len(cores)} cores to use, got {args.workers}")
     if args.status:
         print(status_table(batches, out))
         return
@@ -208,9 +211,6 @@ def main():
         jobs.append((batch.command(d, args.workers), Path(args.logs) / f"{d.name}.log"))
     if jobs and (why := trainer_import_error(ROOT)):
         raise SystemExit(why)
-    cores = usable_cores()[:args.cores]
-    if not 1 <= args.workers <= len(cores):
-        raise SystemExit(f"--workers must be between 1 and the {len(cores)} cores to use, got {args.workers}")
     # A batch over workers is given its cores together; train.py pins each worker to one of them.
     slots = [",".join(map(str, cores[i:i + args.workers]))
              for i in range(0, len(cores) - args.workers + 1, args.workers)]

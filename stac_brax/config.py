@@ -178,9 +178,7 @@ class Config:
     def with_fixed_beta(self) -> "Config":
         """This config with beta fixed at :attr:`initial_beta` and the rules' own settings at their
         defaults: for what reads no learned beta (evaluation), which a rule's state would not fit."""
-        defaults = {f.name: f.default for f in dataclasses.fields(Config)
-                    if f.name in sum(BETA_RULE_OPTIONS.values(), ())}
-        return dataclasses.replace(self, beta=self.initial_beta, **defaults)
+        return dataclasses.replace(self, beta=self.initial_beta, **_beta_rule_defaults())
 
     @property
     def steps_per_chunk(self) -> int:
@@ -283,11 +281,17 @@ BETA_RULE_OPTIONS = {"auto": ("beta_auto_start", "beta_auto_rate", "beta_auto_ma
                      "bandit": ("beta_bandit_arms",)}
 
 
+def _beta_rule_defaults() -> dict:
+    """{flag name: default} of every adaptive-beta rule's own flags."""
+    names = sum(BETA_RULE_OPTIONS.values(), ())
+    return {f.name: f.default for f in dataclasses.fields(Config) if f.name in names}
+
+
 def _check_beta(cfg: Config) -> None:
     """--beta: a finite number >= 0, or 'auto' / 'bandit' for STAC with its rule's settings in range."""
     if not (cfg.beta in BETA_RULES if isinstance(cfg.beta, str) else _is_beta(cfg.beta)):
         raise ConfigError(f"--beta must be a finite number >= 0, auto or bandit, got {cfg.beta!r}")
-    defaults = {f.name: f.default for f in dataclasses.fields(Config)}
+    defaults = _beta_rule_defaults()
     for rule, names in BETA_RULE_OPTIONS.items():
         unused = [name for name in names if cfg.beta != rule and getattr(cfg, name) != defaults[name]]
         if unused:
