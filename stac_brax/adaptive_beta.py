@@ -125,8 +125,6 @@ import jax.numpy as jnp
 
 from stac_brax.replay_buffer import ReplayBuffer, Transition
 
-ADAPT_METRICS = ("beta", "beta_bias", "beta_bias_steps", "beta_bias_ma", "beta_mu", "beta_return",
-                 "beta_adjusted")
 MA_EPS = 1e-8  # ACC's epsilon under the moving average (trainer.py:129)
 
 
@@ -392,13 +390,12 @@ def adapt(control_state: BetaControlState, beta, buffer: ReplayBuffer, train, ag
     """One call per vector step (``num_new`` = num_envs, the default) or per chunk
     (``num_new`` = its transitions): measures and adjusts when due, else passes through.
 
-    Returns ``(control_state, beta, metrics)``, metrics the scalars of
-    ``ADAPT_METRICS``: ``beta`` (after the call), ``beta_bias`` (mean mu - mean R),
-    ``beta_bias_steps`` (steps counted), ``beta_bias_ma``, ``beta_mu``,
-    ``beta_return`` and ``beta_adjusted`` (1 where beta was adjusted), zeros but
-    beta and ma where not due. ``key`` draws a' for the truncation bootstrap.
-    Jittable; the ``lax.cond`` tests ``env_steps`` alone (keep it unbatched
-    under a vmap over runs so that the measurement runs only when due).
+    Returns ``(control_state, beta)``; after an adjustment the state holds its
+    measurement (``bias`` = mean mu - mean R, ``mean_mu``, ``mean_return``,
+    ``count`` of steps counted), which the loop logs. ``key`` draws a' for the
+    truncation bootstrap. Jittable; the ``lax.cond`` tests ``env_steps`` alone
+    (keep it unbatched under a vmap over runs so that the measurement runs only
+    when due).
     """
     num_new = cfg.num_envs if num_new is None else num_new
     beta = jnp.asarray(beta, jnp.float32)
@@ -410,15 +407,9 @@ def adapt(control_state: BetaControlState, beta, buffer: ReplayBuffer, train, ag
         new_state = new_state.replace(bias=keep(m.bias, state.bias), mean_mu=keep(m.mean_mu, state.mean_mu),
                                       mean_return=keep(m.mean_return, state.mean_return),
                                       count=keep(m.count, state.count))
-        metrics = {"beta": new_beta, "beta_bias": m.bias, "beta_bias_steps": m.count.astype(jnp.float32),
-                   "beta_bias_ma": new_state.ma, "beta_mu": m.mean_mu, "beta_return": m.mean_return,
-                   "beta_adjusted": adjusted.astype(jnp.float32)}
-        return new_state, new_beta, metrics
+        return new_state, new_beta
 
     def skip(state, beta):
-        zero = jnp.zeros((), jnp.float32)
-        metrics = {name: zero for name in ADAPT_METRICS}
-        metrics.update(beta=beta, beta_bias_ma=state.ma)
-        return state, beta, metrics
+        return state, beta
 
     return jax.lax.cond(is_due(env_steps, num_new, cfg), run, skip, control_state, beta)

@@ -283,13 +283,13 @@ def test_adapt_raises_beta_on_overestimation_and_lowers_it_on_underestimation(c)
     buf, agent, cfg, count = _offset_critic_setup(c)
     adapt = jax.jit(lambda s, b, steps: ab.adapt(s, b, buf, TRAIN, agent, HP, steps, jax.random.key(0), cfg))
     state, beta = ab.init_control_state(), jnp.float32(0.5)
-    state, beta, metrics = adapt(state, beta, jnp.int32(60))
-    np.testing.assert_allclose(float(metrics["beta_bias"]), c, rtol=1e-4)
-    assert float(metrics["beta_bias_steps"]) == count and float(metrics["beta_adjusted"]) == 1.0
+    state, beta = adapt(state, beta, jnp.int32(60))
+    np.testing.assert_allclose(float(state.bias), c, rtol=1e-4)
+    assert float(state.count) == count and int(state.num_adjustments) == 1
     # First measurement: ma = |c|, so beta moves by exactly eta in the bias's direction.
     np.testing.assert_allclose(float(beta), 0.5 + 0.1 * np.sign(c), rtol=1e-5)
     np.testing.assert_allclose(float(state.ma), abs(c), rtol=1e-4)
-    state, beta, _ = adapt(state, beta, jnp.int32(63))
+    state, beta = adapt(state, beta, jnp.int32(63))
     np.testing.assert_allclose(float(beta), 0.5 + 0.2 * np.sign(c), rtol=1e-5)
     assert int(state.num_adjustments) == 2
 
@@ -334,9 +334,9 @@ def test_window_without_finished_episode_leaves_beta_alone():
     stream = _stream(S, n, np.zeros((S, n)), np.zeros((S, n)))  # nothing ever ends
     buf = _fill(stream, 23)
     cfg = ab.AdaptiveBetaConfig(num_envs=n, window=21, start_after=21, every=3)
-    state, beta, metrics = jax.jit(lambda: ab.adapt(ab.init_control_state(), jnp.float32(0.5), buf, TRAIN, AGENT,
-                                                    HP, jnp.int32(60), jax.random.key(0), cfg))()
-    assert float(metrics["beta_bias_steps"]) == 0 and float(metrics["beta_adjusted"]) == 0
+    state, beta = jax.jit(lambda: ab.adapt(ab.init_control_state(), jnp.float32(0.5), buf, TRAIN, AGENT,
+                                           HP, jnp.int32(60), jax.random.key(0), cfg))()
+    assert float(state.count) == 0 and int(state.num_adjustments) == 0
     assert float(beta) == 0.5 and not bool(state.initialised)
 
 
@@ -357,18 +357,19 @@ def test_adapt_inside_lax_scan_adjusts_only_when_due():
 
     def body(carry, env_steps):
         state, beta = carry
-        state, beta, metrics = ab.adapt(state, beta, buf, TRAIN, agent, HP, env_steps, jax.random.key(1), cfg)
-        return (state, beta), metrics
+        state, beta = ab.adapt(state, beta, buf, TRAIN, agent, HP, env_steps, jax.random.key(1), cfg)
+        return (state, beta), (state.num_adjustments, beta)
 
     steps = jnp.arange(3, 61, 3, dtype=jnp.int32)
-    (state, beta), metrics = jax.jit(lambda: jax.lax.scan(body, (ab.init_control_state(), jnp.float32(0.5)),
-                                                          steps))()
+    (state, beta), (adjustments, betas) = jax.jit(
+        lambda: jax.lax.scan(body, (ab.init_control_state(), jnp.float32(0.5)), steps))()
     expected = [s for s in range(3, 61, 3) if s // 10 > (s - 3) // 10 and s >= 21]  # 21, 30, 42, 51, 60
-    np.testing.assert_array_equal(np.asarray(steps)[np.asarray(metrics["beta_adjusted"]) > 0], expected)
+    adjusted = np.diff(np.asarray(adjustments), prepend=0) > 0
+    np.testing.assert_array_equal(np.asarray(steps)[adjusted], expected)
     assert int(state.num_adjustments) == len(expected)
     np.testing.assert_allclose(float(beta), 0.5 + 0.05 * len(expected), rtol=1e-5)
-    # Between adjustments the metrics carry beta through.
-    np.testing.assert_allclose(np.asarray(metrics["beta"])[-1], float(beta), rtol=1e-6)
+    # Between adjustments beta is carried through unchanged.
+    np.testing.assert_allclose(np.asarray(betas), 0.5 + 0.05 * np.cumsum(adjusted), rtol=1e-5)
 
 
 def test_adapt_vmaps_over_runs():
@@ -418,11 +419,11 @@ def test_adapt_runs_with_the_real_stac_agent_under_jit():
     stream = _crafted()
     buf = _fill(stream, 23)
     cfg = ab.AdaptiveBetaConfig(num_envs=3, window=21, start_after=21, every=3, max_truncations=3)
-    state, beta, metrics = jax.jit(lambda: ab.adapt(ab.init_control_state(), agent.hparams.beta, buf, train, agent,
-                                                    agent.hparams, jnp.int32(60), jax.random.key(1), cfg))()
-    assert float(metrics["beta_bias_steps"]) == 10 and float(metrics["beta_adjusted"]) == 1.0
-    assert np.isfinite(float(metrics["beta_bias"])) and int(state.num_adjustments) == 1
-    assert float(beta) == pytest.approx(0.5 + 0.01 * np.sign(float(metrics["beta_bias"])), rel=1e-5)
+    state, beta = jax.jit(lambda: ab.adapt(ab.init_control_state(), agent.hparams.beta, buf, train, agent,
+                                           agent.hparams, jnp.int32(60), jax.random.key(1), cfg))()
+    assert float(state.count) == 10 and int(state.num_adjustments) == 1
+    assert np.isfinite(float(state.bias))
+    assert float(beta) == pytest.approx(0.5 + 0.01 * np.sign(float(state.bias)), rel=1e-5)
 
 
 # -- in the training loop (--beta auto) ---------------------------------------------
