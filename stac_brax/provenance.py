@@ -85,10 +85,17 @@ def read(run_dir: Path) -> list:
 
 
 def start_segment(run_dir: Path, first_transition: int, resumed: bool = False) -> None:
-    """Starts ``run_dir``'s provenance with this process's segment; a resumed run appends one."""
+    """Starts ``run_dir``'s provenance with this process's segment; a resumed run appends one.
+
+    On a resume the previous segment trained at least up to ``first_transition``; a
+    ``--workers`` batch stopped part way records that only here, since its parent
+    process, which writes this file, never checkpoints.
+    """
     from stac_brax import run_io
 
     segments = read(run_dir) if resumed else []
+    if segments and segments[-1].get("last_transition", 0) < first_transition:
+        segments[-1]["last_transition"] = int(first_transition)
     run_io.write_json(Path(run_dir) / FILE, {"segments": segments + [collect(first_transition)]})
 
 

@@ -69,6 +69,18 @@ def test_resume_from_a_mid_run_snapshot_equals_the_uninterrupted_run(tiny_setup,
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_a_resumed_segment_closes_the_previous_one_where_it_resumes_from(tmp_path):
+    """A --workers batch's parent never checkpoints: stopped part way, its segment ends at
+    the resume point, which the slowest worker's checkpoint holds; a recorded end is kept."""
+    provenance.start_segment(tmp_path, 0)
+    provenance.start_segment(tmp_path, 55_440, resumed=True)
+    assert [(s["first_transition"], s["last_transition"]) for s in provenance.read(tmp_path)] == [
+        (0, 55_440), (55_440, 55_440)]
+    provenance.end_segment(tmp_path, 80_000)
+    provenance.start_segment(tmp_path, 60_000, resumed=True)
+    assert [s["last_transition"] for s in provenance.read(tmp_path)] == [55_440, 80_000, 60_000]
+
+
 def test_kill_9_mid_run_leaves_loadable_files_and_resume_completes(tiny_setup, tmp_path):
     cfg = TINY.__class__(**{**TINY.__dict__, "total_steps": 8000, "eval_every": 2000, "checkpoint_every": 1000})
     out = tmp_path / "killed"
