@@ -216,7 +216,7 @@ def make_chunk(cfg, env, agent: Agent):
                                     hparams=ls.hparams.replace(beta=bandit_beta(cfg, beta_bandit)))
         if auto:
             control, beta = adaptive_beta.adapt(ls.beta_control, ls.hparams.beta, buffer, train, agent,
-                                                   ls.hparams, env_steps, k_adapt[0], rule)
+                                                ls.hparams, env_steps, k_adapt[0], rule)
             new_ls = new_ls.replace(beta_control=control, hparams=ls.hparams.replace(beta=beta))
         return new_ls, stats
 
