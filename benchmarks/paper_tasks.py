@@ -12,9 +12,13 @@ program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
 through a queue, one pinned to each core, XLA single-threaded, at ``--nice``
 (benchmarks/pinned.py). By default a batch runs on a single core, because five
 seeds split 3 + 2 would leave one core idle for the last part of each batch.
-``--workers 2`` runs one batch at a time over both cores instead (``train.py
---workers 2``), which ends a batch in about 60% of the time: for a batch that
-must finish before its machine, and the resume state on it, is gone. A batch
+``--workers 2`` runs each batch over both cores instead (``train.py --workers
+2``: seeds 0-2 on one core, 3-4 on the other), which ends a batch in about 60%
+of the time: for a batch that must finish before its machine, and the resume
+state on it, is gone. The next batch starts as soon as the smaller worker ends,
+its larger worker on the freed core and its smaller one on the busy core at
+SCHED_IDLE until the earlier batch ends (benchmarks/pinned.py), so no core
+idles; batches that another command runs count as earlier ones. A batch
 with a ``summary.json`` is done and skipped; one with a resume state continues
 with ``--resume``; one that another live process is writing is skipped. Stop the command at any time (its batches
 keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
@@ -44,12 +48,13 @@ sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 import argparse
 import dataclasses
+import socket
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from benchmarks.pinned import launch_all, trainer_import_error, usable_cores
+from benchmarks.pinned import launch_all, launch_overlapped, trainer_import_error, usable_cores
 from stac_brax import run_io
 from stac_brax.config import ConfigError
 
@@ -158,6 +163,12 @@ def progress(directory: Path) -> Optional[dict]:
             "rate": float(np.mean(rate)) if rate else float("nan")}
 
 
+def writers_here(out: Path) -> list:
+    """Pids of the live processes on this machine that write a run directory under ``out``."""
+    owners = [run_io.lock_owner(lock.parent) for lock in sorted(Path(out).glob(f"*/{run_io.LOCK_FILE}"))]
+    return [pid for pid, host in filter(None, owners) if host == socket.gethostname() and run_io.alive(pid)]
+
+
 def status_table(batches, out: Path) -> str:
     """One Markdown row per batch: state, transitions per seed, returns so far, rate."""
     lines = ["| batch | state | seeds | transitions per seed | last eval return | average so far | "
@@ -186,7 +197,8 @@ def main():
                    help="cores to use: one batch per core, or per --workers cores")
     p.add_argument("--workers", type=int, default=1,
                    help="worker processes per new batch, each pinned to its own core (train.py --workers); "
-                        "a batch then ends sooner, with a core idle for the last part of it")
+                        "a batch then ends sooner; with one worker per core the next batch starts on the "
+                        "first core a batch frees")
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "runs"))
     p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
@@ -211,10 +223,15 @@ def main():
         jobs.append((batch.command(d, args.workers), Path(args.logs) / f"{d.name}.log"))
     if jobs and (why := trainer_import_error(ROOT)):
         raise SystemExit(why)
-    # A batch over workers is given its cores together; train.py pins each worker to one of them.
-    slots = [",".join(map(str, cores[i:i + args.workers]))
-             for i in range(0, len(cores) - args.workers + 1, args.workers)]
-    codes = launch_all(jobs, slots, args.nice)
+    if args.workers == len(cores) > 1:
+        # Each batch over all the cores, the next starting on the core its predecessor's
+        # smaller worker frees, beside the batches that are running already.
+        codes = launch_overlapped(jobs, cores, args.nice, running_elsewhere=writers_here(out))
+    else:
+        # A batch over workers is given its cores together; train.py pins each worker to one of them.
+        slots = [",".join(map(str, cores[i:i + args.workers]))
+                 for i in range(0, len(cores) - args.workers + 1, args.workers)]
+        codes = launch_all(jobs, slots, args.nice)
     print(status_table(batches, out))
     sys.exit(1 if any(codes.values()) else 0)
 

@@ -179,7 +179,7 @@ RESUME_FILE = "resume.npz"
 LOCK_FILE = "lock"  # "<pid>@<host>" of the process writing the run directory
 
 
-def _lock_owner(run_dir: Path) -> Optional[tuple]:
+def lock_owner(run_dir: Path) -> Optional[tuple]:
     """``(pid, host)`` written in ``run_dir``'s lock, or None."""
     pid, _, host = (_read_text(Path(run_dir) / LOCK_FILE) or "").strip().partition("@")
     try:
@@ -188,7 +188,8 @@ def _lock_owner(run_dir: Path) -> Optional[tuple]:
         return None
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this machine."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -200,14 +201,14 @@ def _alive(pid: int) -> bool:
 
 def check_not_locked(run_dir: Path, flag: str) -> None:
     """Refuses (one line, naming the owner) a run directory that a live process is still writing."""
-    owner = _lock_owner(run_dir)
+    owner = lock_owner(run_dir)
     if owner is None:
         return
     pid, host = owner
     if host != socket.gethostname():
         raise ConfigError(f"{flag} {run_dir}: in use by process {pid} on {host}; if it is gone, "
                           f"remove {Path(run_dir) / LOCK_FILE}")
-    if pid != os.getpid() and _alive(pid):
+    if pid != os.getpid() and alive(pid):
         raise ConfigError(f"{flag} {run_dir}: still being written by process {pid}; stop it or wait for it to end")
 
 
@@ -221,12 +222,12 @@ def lock(run_dir: Path) -> None:
     if _create_exclusively(path, text):
         return
     for _ in range(20):  # a lock just created may not hold its pid yet
-        if _lock_owner(run_dir) is not None:
+        if lock_owner(run_dir) is not None:
             break
         time.sleep(0.05)
     stale = _read_text(path)  # read before the check: what the check finds dead is at most this old
     check_not_locked(run_dir, "writing")
-    owner = _lock_owner(run_dir)
+    owner = lock_owner(run_dir)
     if owner is not None and owner[0] == os.getpid():
         atomic_write_text(path, text)
         return
@@ -283,7 +284,7 @@ def _create_exclusively(path: Path, text: str) -> bool:
 
 def unlock(run_dir: Path) -> None:
     """Removes this process's lock from ``run_dir`` (another process's lock is left alone)."""
-    owner = _lock_owner(run_dir)
+    owner = lock_owner(run_dir)
     if owner is not None and owner[0] == os.getpid():
         (Path(run_dir) / LOCK_FILE).unlink(missing_ok=True)
 

@@ -5,6 +5,7 @@ import importlib.util
 import os
 import socket
 import sys
+import time
 from pathlib import Path
 
 from stac_brax import run_io
@@ -83,7 +84,9 @@ def test_state_and_progress_read_the_batch_files(tmp_path):
     # a live process other than this one (this process's parent) writes it
     (d / run_io.LOCK_FILE).write_text(f"{os.getppid()}@{socket.gethostname()}\n")
     assert paper_tasks.state(d) == "running"
+    assert paper_tasks.writers_here(tmp_path) == [os.getppid()]  # the overlapped queue counts its cores
     (d / run_io.LOCK_FILE).unlink()
+    assert paper_tasks.writers_here(tmp_path) == []
     (d / "summary.json").write_text("{}")
     assert paper_tasks.state(d) == "done"
     table = paper_tasks.status_table(paper_tasks.CAMPAIGN[2:4], tmp_path)
@@ -103,6 +106,85 @@ def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
     assert pinned.launch_all([(job, tmp_path / "both.log")], [cores], nice=5, poll_seconds=0.05) == {
         str(tmp_path / "both.log"): 0}
     assert (tmp_path / "both.log").read_text().strip() == str(pinned.usable_cores())
+
+
+# A stand-in for train.py --workers: starts one child per duration, each logging its core,
+# scheduling policy and nice value until it ends, and waits for them.
+FAKE_WORKER = """
+import json, os, sys, time
+end = time.time() + float(sys.argv[2])
+with open(sys.argv[1], "a") as f:
+    while time.time() < end:
+        f.write(json.dumps([time.time(), sorted(os.sched_getaffinity(0)), os.sched_getscheduler(0),
+                            os.getpriority(os.PRIO_PROCESS, 0)]) + chr(10))
+        f.flush()
+        time.sleep(0.02)
+"""
+FAKE_BATCH = f"""
+import subprocess, sys
+out, durations = sys.argv[1], sys.argv[2:]
+children = [subprocess.Popen([sys.executable, "-c", {FAKE_WORKER!r}, f"{{out}}.worker{{i}}", d])
+            for i, d in enumerate(durations)]
+sys.exit(max(c.wait() for c in children))
+"""
+
+
+def _records(path):
+    import json
+
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _two_cores():
+    import pytest
+
+    cores = pinned.usable_cores()[:2]
+    if len(cores) < 2:
+        pytest.skip("needs two cores")
+    return cores
+
+
+def test_the_overlapped_launcher_starts_the_next_batch_on_the_core_a_worker_frees(tmp_path):
+    cores = _two_cores()
+    script = tmp_path / "fake_batch.py"
+    script.write_text(FAKE_BATCH)
+    # Batch a: a long worker and a short one (seeds 3 + 2); b starts when a's short one ends.
+    jobs = [([sys.executable, script, tmp_path / "a", "2.5", "0.8"], tmp_path / "a.log"),
+            ([sys.executable, script, tmp_path / "b", "2.5", "2.5"], tmp_path / "b.log")]
+    codes = pinned.launch_overlapped(jobs, cores, nice=7, poll_seconds=0.05)
+    assert codes == {str(tmp_path / "a.log"): 0, str(tmp_path / "b.log"): 0}
+    a0, a1, b0, b1 = (_records(tmp_path / name) for name in ("a.worker0", "a.worker1", "b.worker0", "b.worker1"))
+    assert a1[-1][0] < b0[0][0] < a0[-1][0] - 1.0  # b started once a's short worker ended
+    assert a0[-1][1] == [cores[0]] and a1[-1][1] == [cores[1]] and a0[-1][3] == 7
+    assert b0[-1][1] == [cores[1]]  # b's first worker on the core a freed, at nice 7 throughout
+    assert all(r[2] == os.SCHED_OTHER and r[3] == 7 for r in b0)
+    # b's second worker on a's busy core: SCHED_IDLE while a's worker runs there, then nice 7
+    while_a = [r for r in b1 if r[0] < a0[-1][0] - 0.2][10:]
+    after_a = [r for r in b1 if r[0] > a0[-1][0] + 0.2]
+    assert while_a and all(r[1] == [cores[0]] and r[2] == os.SCHED_IDLE for r in while_a)
+    assert after_a and all(r[1] == [cores[0]] and r[2] == os.SCHED_OTHER and r[3] == 7 for r in after_a)
+
+
+def test_the_overlapped_launcher_counts_a_batch_started_elsewhere(tmp_path):
+    import subprocess
+
+    cores = _two_cores()
+    script = tmp_path / "fake_batch.py"
+    script.write_text(FAKE_BATCH)
+    # A batch another command started, one worker left, pinned to the second core.
+    other = subprocess.Popen(["taskset", "-c", str(cores[1]), sys.executable, script, tmp_path / "x", "2.0"])
+    try:
+        while not (tmp_path / "x.worker0").exists():
+            time.sleep(0.01)
+        job = ([sys.executable, script, tmp_path / "b", "1.0", "2.5"], tmp_path / "b.log")
+        assert pinned.launch_overlapped([job], cores, nice=7, running_elsewhere=(other.pid,),
+                                        poll_seconds=0.05) == {str(tmp_path / "b.log"): 0}
+    finally:
+        other.wait()
+    x, b0, b1 = (_records(tmp_path / name) for name in ("x.worker0", "b.worker0", "b.worker1"))
+    assert b0[-1][1] == [cores[0]] and b1[-1][1] == [cores[1]]
+    assert any(r[2] == os.SCHED_IDLE for r in b1 if r[0] < x[-1][0])
+    assert b1[-1][2] == os.SCHED_OTHER and b1[-1][3] == 7
 
 
 def test_the_import_check_finds_a_checkout_whose_trainer_does_not_import(tmp_path):
