@@ -10,15 +10,14 @@ Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
 program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
 16 envs, UTD 1, an evaluation every ``eval_every`` transitions. Batches go
 through a queue, one pinned to each core, XLA single-threaded, at ``--nice``
-(benchmarks/pinned.py). By default a batch runs on a single core, because five
-seeds split 3 + 2 would leave one core idle for the last part of each batch.
+(benchmarks/pinned.py); by default a batch runs on a single core.
 ``--workers 2`` runs each batch over both cores instead (``train.py --workers
 2``: seeds 0-2 on one core, 3-4 on the other), which ends a batch in about 60%
 of the time: for a batch that must finish before its machine, and the resume
 state on it, is gone. The next batch starts as soon as the smaller worker ends,
 its larger worker on the freed core and its smaller one on the busy core at
 SCHED_IDLE until the earlier batch ends (benchmarks/pinned.py), so no core
-idles; batches that another command runs count as earlier ones. A batch
+idles between batches; batches that another command runs count as earlier ones. A batch
 with a ``summary.json`` is done and skipped; one with a resume state continues
 with ``--resume``; one that another live process is writing is skipped. Stop the command at any time (its batches
 keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
