@@ -5,6 +5,7 @@
     python benchmarks/paper_tasks.py --only walker2d halfcheetah
     python benchmarks/paper_tasks.py --study beta  # --beta auto and beta 0 beside Table 5's beta
     python benchmarks/paper_tasks.py --study bandit  # --beta bandit beside them
+    python benchmarks/paper_tasks.py --study beta campaign --workers 2  # one queue, in this order
 
 Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
 program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
@@ -189,9 +190,9 @@ def main():
     p.add_argument("--only", nargs="+", metavar="TASK", choices=[t.name for t in TASKS],
                    help="these tasks only (default: all, in the campaign's order)")
     p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS))
-    p.add_argument("--study", choices=list(STUDIES), default="campaign",
+    p.add_argument("--study", nargs="+", choices=list(STUDIES), default=["campaign"],
                    help="which batches: the paper's STAC and SAC (campaign), the adaptive-beta study (beta) or "
-                        "its bandit rule (bandit)")
+                        "its bandit rule (bandit); several go into one queue in the order given")
     p.add_argument("--cores", type=int, default=len(usable_cores()),
                    help="cores to use: one batch per core, or per --workers cores")
     p.add_argument("--workers", type=int, default=1,
@@ -203,7 +204,7 @@ def main():
     p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
     p.add_argument("--status", action="store_true", help="print each batch's progress and exit")
     args = p.parse_args()
-    batches = [b for b in STUDIES[args.study]
+    batches = [b for study in dict.fromkeys(args.study) for b in STUDIES[study]
                if (args.only is None or b.task.name in args.only) and b.algo in args.algos]
     out = Path(args.out)
     cores = usable_cores()[:args.cores]
