@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections.abc
 import csv
+import fcntl
 import io
 import json
 import os
@@ -200,41 +201,78 @@ def alive(pid: int) -> bool:
 
 
 def check_not_locked(run_dir: Path, flag: str) -> None:
-    """Refuses (one line, naming the owner) a run directory that a live process is still writing."""
-    owner = lock_owner(run_dir)
-    if owner is None:
+    """Refuses (one line, naming the owner) a run directory that another live process is writing."""
+    path = Path(run_dir) / LOCK_FILE
+    if _key(path) in _HELD:
         return
-    pid, host = owner
-    if host != socket.gethostname():
-        raise ConfigError(f"{flag} {run_dir}: in use by process {pid} on {host}; if it is gone, "
-                          f"remove {Path(run_dir) / LOCK_FILE}")
-    if pid != os.getpid() and alive(pid):
-        raise ConfigError(f"{flag} {run_dir}: still being written by process {pid}; stop it or wait for it to end")
+    owner = lock_owner(run_dir)
+    if owner is not None:
+        pid, host = owner
+        if host != socket.gethostname():
+            raise ConfigError(f"{flag} {run_dir}: in use by process {pid} on {host}; if it is gone, "
+                              f"remove {path}")
+        # A live pid alone refuses too: a writer of an earlier version holds no file lock.
+        if pid != os.getpid() and alive(pid):
+            raise ConfigError(f"{flag} {run_dir}: still being written by process {pid}; stop it or wait for it to end")
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return  # no lock
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise _refusal(run_dir, flag) from None
+    finally:
+        os.close(fd)  # releases the shared lock taken to look
+
+
+# Open lock files of this process, by path: a file lock lasts as long as its descriptor,
+# and the OS drops it when the process ends, however it ends.
+_HELD: dict = {}
+
+
+def _key(path: Path) -> str:
+    return os.path.abspath(path)
+
+
+def _refusal(run_dir: Path, flag: str) -> ConfigError:
+    owner = lock_owner(run_dir)
+    if owner is not None and owner[0] != os.getpid():
+        return ConfigError(f"{flag} {run_dir}: still being written by process {owner[0]}; stop it or wait for it to end")
+    return ConfigError(f"{flag} {run_dir}: another process is starting on it; wait for it, or stop it")
 
 
 def lock(run_dir: Path) -> None:
-    """Marks ``run_dir`` as written by this process (a lock of a dead process is taken over, saying so;
-    a live one's is refused)."""
-    text = f"{os.getpid()}@{socket.gethostname()}\n"
+    """Marks ``run_dir`` as written by this process until :func:`unlock` or the process's end.
+
+    An exclusive file lock (``flock``) on ``run_dir/lock``, which names the process: of several
+    processes starting on one directory at once, one gets it and the others are refused. A lock
+    left by a process that has ended is taken over, saying so; a live one's is refused.
+    """
     path = Path(run_dir) / LOCK_FILE
-    # Exclusive creation: of two processes starting on one directory at once, one creates
-    # the lock and the other finds the winner's live lock below.
-    if _create_exclusively(path, text):
+    if _key(path) in _HELD:
         return
-    for _ in range(20):  # a lock just created may not hold its pid yet
-        if lock_owner(run_dir) is not None:
-            break
-        time.sleep(0.05)
-    stale = _read_text(path)  # read before the check: what the check finds dead is at most this old
     check_not_locked(run_dir, "writing")
-    owner = lock_owner(run_dir)
-    if owner is not None and owner[0] == os.getpid():
-        atomic_write_text(path, text)
-        return
-    if not _take_over(path, stale, text):
-        raise ConfigError(f"writing {run_dir}: another process took over its lock at the same moment")
-    if owner is not None:
-        print(f"{run_dir}: taking over the lock of process {owner[0]}, which is gone", flush=True)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise _refusal(run_dir, "writing") from None
+        try:
+            current = os.stat(path).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == os.fstat(fd).st_ino:
+            break
+        os.close(fd)  # its owner removed that file on ending, after we opened it: lock the new one
+    previous = lock_owner(run_dir)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}@{socket.gethostname()}\n".encode(), 0)
+    _HELD[_key(path)] = fd
+    if previous is not None and previous[0] != os.getpid():
+        print(f"{run_dir}: taking over the lock of process {previous[0]}, which is gone", flush=True)
 
 
 def _read_text(path: Path) -> Optional[str]:
@@ -244,49 +282,13 @@ def _read_text(path: Path) -> Optional[str]:
         return None
 
 
-def _take_over(path: Path, stale: Optional[str], text: str) -> bool:
-    """Replaces the lock at ``path``, found holding ``stale`` (a gone process's pid, or
-    unreadable), with ``text``; False if another process took it over first.
-
-    Renaming is atomic, so of two processes taking over one lock, one moves the
-    stale lock aside; the other finds no lock, or moves the winner's aside, sees
-    that it is not the stale one, and puts it back.
-    """
-    aside = path.with_name(f"{path.name}.{os.getpid()}")
-    try:
-        os.rename(path, aside)
-    except FileNotFoundError:
-        if stale is not None:
-            return False  # the other process moved it first
-    else:
-        moved = _read_text(aside)
-        if moved != stale:
-            try:
-                os.link(aside, path)  # back, unless a third process has created one meanwhile
-            except OSError:
-                pass
-            aside.unlink(missing_ok=True)
-            return False
-        aside.unlink(missing_ok=True)
-    return _create_exclusively(path, text)
-
-
-def _create_exclusively(path: Path, text: str) -> bool:
-    """Creates ``path`` holding ``text``; False if it exists."""
-    try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
-    except FileExistsError:
-        return False
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    return True
-
-
 def unlock(run_dir: Path) -> None:
     """Removes this process's lock from ``run_dir`` (another process's lock is left alone)."""
-    owner = lock_owner(run_dir)
-    if owner is not None and owner[0] == os.getpid():
-        (Path(run_dir) / LOCK_FILE).unlink(missing_ok=True)
+    path = Path(run_dir) / LOCK_FILE
+    fd = _HELD.pop(_key(path), None)
+    if fd is not None:
+        path.unlink(missing_ok=True)  # while still locked, so no process locks the file being removed
+        os.close(fd)
 
 
 def _is_key(x) -> bool:

@@ -178,18 +178,28 @@ def test_overwrite_replaces_an_existing_run_directory(tmp_path):
     assert not (out / "old.txt").exists() and (out / "metrics.csv").is_file()
 
 
+def _holder(run_dir, write_pid=True):
+    """A process that takes ``run_dir``'s lock (``write_pid=False``: only the file lock, as in the
+    moment before its pid is written) and holds it until killed."""
+    take = (f"from stac_brax import run_io; run_io.lock({str(run_dir)!r})" if write_pid else
+            f"import fcntl, os; fd = os.open({str(run_dir / run_io.LOCK_FILE)!r}, os.O_RDWR | os.O_CREAT); "
+            "fcntl.flock(fd, fcntl.LOCK_EX)")
+    proc = subprocess.Popen([sys.executable, "-c", f"{take}; print('locked', flush=True); import time; time.sleep(60)"],
+                            stdout=subprocess.PIPE, text=True)
+    while (line := proc.stdout.readline()) and line.strip() != "locked":  # a takeover's message first
+        pass
+    assert line.strip() == "locked"
+    return proc
+
+
 def test_a_directory_a_live_process_writes_is_refused_and_a_dead_ones_lock_taken_over(run_copy, capsys):
     """--resume and --overwrite of a run that another live process is writing stop in one line
-    naming that process; once it is gone, its lock is taken over with a message."""
-    import socket
-    import subprocess
-    import sys
-
+    naming that process; once it is gone (killed: its lock file stays), its lock is taken over
+    with a message."""
     import train
 
-    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    owner = _holder(run_copy)
     try:
-        (run_copy / run_io.LOCK_FILE).write_text(f"{owner.pid}@{socket.gethostname()}\n")
         assert train.main(["--resume", str(run_copy)]) == 2
         err = capsys.readouterr().err.strip()
         assert err == f"train.py: error: --resume {run_copy}: still being written by process {owner.pid}; " \
@@ -199,6 +209,7 @@ def test_a_directory_a_live_process_writes_is_refused_and_a_dead_ones_lock_taken
     finally:
         owner.kill()
         owner.wait()
+    assert (run_copy / run_io.LOCK_FILE).is_file()
     run_io.check_not_locked(run_copy, "--resume")  # its owner is gone: no refusal
     run_io.lock(run_copy)
     assert f"taking over the lock of process {owner.pid}, which is gone" in capsys.readouterr().out
@@ -206,60 +217,89 @@ def test_a_directory_a_live_process_writes_is_refused_and_a_dead_ones_lock_taken
     assert not (run_copy / run_io.LOCK_FILE).exists()
 
 
-def test_the_lock_is_created_exclusively_and_a_lock_being_written_is_waited_for(tmp_path):
-    """Of two processes starting on one directory, the second finds the first's lock even when it
-    looks in the moment between the lock's creation and its pid being written."""
+def test_the_lock_names_its_process_and_one_held_before_its_pid_is_written_is_refused(tmp_path):
+    """The lock file holds "<pid>@<host>"; a process that has taken the file lock but not yet
+    written its pid still keeps everyone else out; so does a live pid alone (a writer of an
+    earlier version, which holds no file lock)."""
     import socket
-    import threading
 
-    run_io.lock(tmp_path)  # no lock yet: created exclusively
+    run_io.lock(tmp_path)
     assert (tmp_path / run_io.LOCK_FILE).read_text() == f"{os.getpid()}@{socket.gethostname()}\n"
+    run_io.lock(tmp_path)  # again from the same process: still ours
+    run_io.check_not_locked(tmp_path, "--resume")
     run_io.unlock(tmp_path)
-    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    assert not (tmp_path / run_io.LOCK_FILE).exists()
+    owner = _holder(tmp_path, write_pid=False)
     try:
-        (tmp_path / run_io.LOCK_FILE).write_text("")  # created, pid not yet written
-        writer = threading.Timer(0.3, lambda: (tmp_path / run_io.LOCK_FILE).write_text(
-            f"{owner.pid}@{socket.gethostname()}\n"))
-        writer.start()
-        with pytest.raises(ConfigError, match=f"still being written by process {owner.pid}"):
+        with pytest.raises(ConfigError, match="another process is starting on it"):
             run_io.lock(tmp_path)
-        writer.join()
+        with pytest.raises(ConfigError, match="another process is starting on it"):
+            run_io.check_not_locked(tmp_path, "--resume")
     finally:
         owner.kill()
         owner.wait()
+    earlier = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / run_io.LOCK_FILE).write_text(f"{earlier.pid}@{socket.gethostname()}\n")
+        with pytest.raises(ConfigError, match=f"still being written by process {earlier.pid}"):
+            run_io.lock(tmp_path)
+    finally:
+        earlier.kill()
+        earlier.wait()
+    run_io.lock(tmp_path)
+    run_io.unlock(tmp_path)
 
 
 def test_of_two_processes_taking_over_a_gone_process_lock_only_one_gets_it(tmp_path, monkeypatch):
-    """Another process that takes over a dead owner's lock between our check and our takeover
-    keeps it: we refuse, and its lock is left in place; a lock still holding the dead owner is ours."""
+    """Another process that takes over a dead owner's lock between our check and our lock keeps
+    it, and we refuse; a lock file its owner removes while we wait for it is not taken for ours."""
     import socket
 
     host = socket.gethostname()
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()
-    winner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     path = tmp_path / run_io.LOCK_FILE
-    check = run_io.check_not_locked
+    path.write_text(f"{gone.pid}@{host}\n")
+    check, started = run_io.check_not_locked, []
 
     def check_then_lose_the_race(run_dir, flag):
         check(run_dir, flag)  # the owner is gone: passes
-        path.write_text(f"{winner.pid}@{host}\n")  # the other process takes over first
+        started.append(_holder(tmp_path))  # the other process takes over first
 
+    monkeypatch.setattr(run_io, "check_not_locked", check_then_lose_the_race)
     try:
-        path.write_text(f"{gone.pid}@{host}\n")
-        monkeypatch.setattr(run_io, "check_not_locked", check_then_lose_the_race)
-        with pytest.raises(ConfigError, match="another process took over its lock at the same moment"):
+        with pytest.raises(ConfigError, match="still being written by process") as refused:
             run_io.lock(tmp_path)
-        assert path.read_text() == f"{winner.pid}@{host}\n"
-        assert sorted(p.name for p in tmp_path.iterdir()) == [run_io.LOCK_FILE]  # nothing left aside
-        monkeypatch.setattr(run_io, "check_not_locked", check)
-        path.write_text(f"{gone.pid}@{host}\n")
-        run_io.lock(tmp_path)
-        assert path.read_text() == f"{os.getpid()}@{host}\n"
-        run_io.unlock(tmp_path)
+        assert f"process {started[0].pid};" in str(refused.value)
+        assert path.read_text() == f"{started[0].pid}@{host}\n"
     finally:
-        winner.kill()
-        winner.wait()
+        for proc in started:
+            proc.kill()
+            proc.wait()
+    monkeypatch.setattr(run_io, "check_not_locked", check)
+    # We open the file, then its owner removes it on ending and a third process locks a new one.
+    flock, third = run_io.fcntl.flock, []
+
+    def flock_after_the_file_is_replaced(fd, operation):
+        if operation & run_io.fcntl.LOCK_EX and not third:
+            path.unlink()
+            third.append(_holder(tmp_path))
+        return flock(fd, operation)
+
+    monkeypatch.setattr(run_io.fcntl, "flock", flock_after_the_file_is_replaced)
+    try:
+        with pytest.raises(ConfigError, match="still being written by process") as refused:
+            run_io.lock(tmp_path)
+        assert f"process {third[0].pid};" in str(refused.value)
+    finally:
+        for proc in third:
+            proc.kill()
+            proc.wait()
+    monkeypatch.setattr(run_io.fcntl, "flock", flock)
+    assert run_io.lock_owner(tmp_path)[0] == third[0].pid  # the third's lock was left as it was
+    run_io.lock(tmp_path)
+    assert path.read_text() == f"{os.getpid()}@{host}\n"
+    run_io.unlock(tmp_path)
 
 
 def test_resume_state_is_keyed_by_field_names(tmp_path):
