@@ -156,14 +156,22 @@ def _held(batches: list, cores: list) -> list:
 
 
 def _children(pid: int) -> list:
-    """The live child processes of ``pid``, oldest first."""
+    """The live child processes of ``pid`` that run this Python (not, say, a ``git`` it runs),
+    oldest first."""
     found = []
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             fields = _stat(int(entry))
-            if fields and int(fields[1]) == pid and fields[0] != "Z":
+            if fields and int(fields[1]) == pid and fields[0] != "Z" and _runs_python(int(entry)):
                 found.append((int(fields[19]), int(entry)))  # start time in clock ticks, pid
     return [child for _, child in sorted(found)]
+
+
+def _runs_python(pid: int) -> bool:
+    try:
+        return os.path.realpath(f"/proc/{pid}/exe") == os.path.realpath(sys.executable)
+    except OSError:
+        return False
 
 
 def _stat(pid: int) -> Optional[list]:
