@@ -74,17 +74,13 @@ def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) ->
 
 @dataclasses.dataclass
 class _Batch:
-    pid: int  # the job's process
-    workers: dict  # worker pid -> the core it is pinned to (None: every core)
-    proc: Optional[subprocess.Popen] = None  # None for a job started elsewhere
+    workers: dict  # live worker pid -> the core it is pinned to
+    proc: Optional[subprocess.Popen] = None  # None for a job another command started
     log: Optional[Path] = None
-
-    def ended(self) -> bool:
-        return self.proc.poll() is not None if self.proc else not _alive(self.pid)
 
 
 def launch_overlapped(jobs: list, cores: list, nice: int, running_elsewhere: tuple = (),
-                      poll_seconds: float = 5.0, start_seconds: float = 300.0) -> dict:
+                      poll_seconds: float = 5.0, start_seconds: float = 60.0) -> dict:
     """Runs ``(command, log path)`` jobs that each start one worker process per core
     (``train.py --workers len(cores)``), the next job starting as soon as a core is free.
 
@@ -92,25 +88,28 @@ def launch_overlapped(jobs: list, cores: list, nice: int, running_elsewhere: tup
     the batch before its first, and its core would idle. Here the next job starts then: its
     first (largest) workers go to the free cores, its others to busy cores, where they run at
     SCHED_IDLE (only in time the earlier job's worker leaves unused, so the earlier job ends as
-    soon as it would alone) until that core's earlier worker ends, and then at ``nice``. At most
-    ``len(cores)`` jobs run at once. Every poll re-applies each worker's core and priority to all
-    of its threads, so threads XLA starts later follow.
+    soon as it would alone) until a core is free for them, and then at ``nice``. Without the
+    right to leave SCHED_IDLE (:func:`can_yield`) they run at ``nice`` throughout, sharing the
+    core. At most ``len(cores)`` jobs run at once. Every poll re-applies each worker's core and
+    priority to all of its threads, so threads XLA starts later follow.
 
-    A job's workers are its child processes, in the order it started them (train.py starts worker
-    0, the largest share, first); a job that starts none within ``start_seconds`` holds every
-    core until it ends. ``running_elsewhere``: pids of such jobs that another command started
-    and that still run here; they count as earlier jobs, each worker holding the core it is
-    pinned to. Returns ``{log path: exit code}``; a failed job is reported on one line and the
-    queue goes on.
+    A job's workers are the Python processes it starts, in the order it started them (train.py
+    starts worker 0, the largest share, first); a job that starts none within ``start_seconds``
+    (a resumed single-process batch) is pinned to one core. ``running_elsewhere``: pids of such
+    jobs that another command started; their workers (or they, if pinned to one core) hold their
+    cores as earlier jobs, and are left as they are. Returns ``{log path: exit code}`` of
+    ``jobs``; a failed job is reported on one line and the queue goes on.
     """
-    running = [_Batch(pid, {child: _pinned_core(child) for child in _children(pid)} or {pid: _pinned_core(pid)})
-               for pid in running_elsewhere if _alive(pid)]
-    jobs, codes = list(jobs), {}
+    running = [_Batch(_workers_of(pid)) for pid in running_elsewhere]
+    jobs, codes, yielding = list(jobs), {}, can_yield(nice)
     env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
     all_cores = ",".join(map(str, cores))
-    while jobs or running:
-        busy = _held(running, cores)
-        free = [core for core in cores if core not in busy]
+    while jobs or any(batch.proc for batch in running):
+        for batch in running:
+            batch.workers = {pid: core for pid, core in batch.workers.items() if _alive(pid)}
+        running = [batch for batch in running if batch.workers or batch.proc]
+        _move_to_free_cores(running, cores)
+        free = [core for core in cores if core not in _held(running)]
         if jobs and free and len(running) < len(cores):
             command, log = jobs.pop(0)
             print(f"cores {all_cores}: {' '.join(str(c) for c in command[1:])}", flush=True)
@@ -118,24 +117,50 @@ def launch_overlapped(jobs: list, cores: list, nice: int, running_elsewhere: tup
             with open(log, "a") as out:
                 proc = subprocess.Popen(["taskset", "-c", all_cores, "nice", "-n", str(nice), *map(str, command)],
                                         stdout=out, stderr=subprocess.STDOUT, env=env)
-            workers = _wait_for_children(proc, start_seconds, poll_seconds)
-            order = free + busy  # busy cores in the order their jobs started
-            running.append(_Batch(proc.pid, {pid: order[i % len(order)] for i, pid in enumerate(workers)}
-                                  or {proc.pid: None}, proc, Path(log)))
+            workers = _wait_for_children(proc, start_seconds) or [proc.pid]
+            order = free + _held(running)  # then the busy cores, in the order their jobs started
+            running.append(_Batch({pid: order[i % len(order)] for i, pid in enumerate(workers)}, proc, Path(log)))
             continue
         for i, batch in enumerate(running):
-            earlier = _held(running[:i], cores)
-            for pid, core in batch.workers.items():
-                if core is not None:
-                    _place(pid, core, yielding=core in earlier, nice=nice)
-        time.sleep(poll_seconds)
-        for batch in [b for b in running if b.ended()]:
             if batch.proc is not None:
-                if batch.proc.returncode != 0:
-                    print(f"exit {batch.proc.returncode}; see {batch.log}", flush=True)
-                codes[str(batch.log)] = batch.proc.returncode
+                earlier = _held(running[:i])
+                for pid, core in batch.workers.items():
+                    _place(pid, core, idle=yielding and core in earlier)
+        time.sleep(poll_seconds)
+        for batch in [b for b in running if b.proc is not None and b.proc.poll() is not None]:
+            if batch.proc.returncode != 0:
+                print(f"exit {batch.proc.returncode}; see {batch.log}", flush=True)
+            codes[str(batch.log)] = batch.proc.returncode
             running.remove(batch)
     return codes
+
+
+def can_yield(nice: int) -> bool:
+    """Whether this process may put a thread at SCHED_IDLE and take it back to SCHED_OTHER at
+    ``nice``: root, or an RLIMIT_NICE that allows ``nice`` (Linux refuses the way back otherwise)."""
+    import resource
+
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20 - nice
+
+
+def _workers_of(pid: int) -> dict:
+    """``{pid: core}`` of a running job's workers that are pinned to one core each; the job
+    itself if it runs alone on one core; empty for anything else (a pid now used by another
+    program holds no core)."""
+    pinned = {child: _pinned_core(child) for child in _children(pid)}
+    pinned = pinned or ({pid: _pinned_core(pid)} if _runs_python(pid) else {})
+    return {p: core for p, core in pinned.items() if core is not None}
+
+
+def _move_to_free_cores(batches: list, cores: list) -> None:
+    """Moves a worker that shares a core with an earlier job's to a core that nobody uses."""
+    for i, batch in enumerate(batches):
+        if batch.proc is None:
+            continue
+        for pid, core in batch.workers.items():
+            free = [c for c in cores if c not in _held(batches)]
+            if free and core in _held(batches[:i]):
+                batch.workers[pid] = free[0]
 
 
 def _pinned_core(pid: int) -> Optional[int]:
@@ -147,12 +172,9 @@ def _pinned_core(pid: int) -> Optional[int]:
     return next(iter(allowed)) if len(allowed) == 1 else None
 
 
-def _held(batches: list, cores: list) -> list:
-    """The cores the live workers of ``batches`` are pinned to, in the order the batches started;
-    a batch without workers holds every core."""
-    held = [core for batch in batches for pid, core in batch.workers.items() if _alive(pid)
-            for core in (cores if core is None else [core])]
-    return list(dict.fromkeys(held))
+def _held(batches: list) -> list:
+    """The cores the live workers of ``batches`` are pinned to, in the order the batches started."""
+    return list(dict.fromkeys(core for batch in batches for pid, core in batch.workers.items() if _alive(pid)))
 
 
 def _children(pid: int) -> list:
@@ -188,32 +210,29 @@ def _alive(pid: int) -> bool:
     return fields is not None and fields[0] != "Z"
 
 
-def _wait_for_children(proc: subprocess.Popen, seconds: float, poll_seconds: float) -> list:
+def _wait_for_children(proc: subprocess.Popen, seconds: float, settle_seconds: float = 1.0) -> list:
     """The worker processes ``proc`` starts (empty if it ends, or starts none within ``seconds``)."""
     deadline = time.monotonic() + seconds
     while proc.poll() is None and time.monotonic() < deadline:
-        children = _children(proc.pid)
-        if children:
-            time.sleep(min(poll_seconds, 1.0))  # train.py starts its workers one right after another
+        if _children(proc.pid):
+            time.sleep(settle_seconds)  # train.py starts its workers one right after another
             return _children(proc.pid)
-        time.sleep(min(poll_seconds, 1.0))
+        time.sleep(0.1)
     return []
 
 
-def _place(pid: int, core: int, yielding: bool, nice: int) -> None:
-    """Pins every thread of ``pid`` to ``core``, at SCHED_IDLE while ``yielding``, else at ``nice``."""
+def _place(pid: int, core: int, idle: bool) -> None:
+    """Pins every thread of ``pid`` to ``core``, at SCHED_IDLE if ``idle``, else at SCHED_OTHER."""
     try:
         threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
     except OSError:
         return  # ended
+    policy = os.SCHED_IDLE if idle else os.SCHED_OTHER
     for tid in threads:
         try:
             if os.sched_getaffinity(tid) != {core}:
                 os.sched_setaffinity(tid, {core})
-            policy = os.SCHED_IDLE if yielding else os.SCHED_OTHER
             if os.sched_getscheduler(tid) != policy:
-                os.sched_setscheduler(tid, policy, os.sched_param(0))
-                if not yielding:
-                    os.setpriority(os.PRIO_PROCESS, tid, nice)
-        except OSError:
+                os.sched_setscheduler(tid, policy, os.sched_param(0))  # keeps the thread's nice value
+        except ProcessLookupError:
             pass  # the thread ended meanwhile

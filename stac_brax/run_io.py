@@ -232,7 +232,7 @@ _HELD: dict = {}
 
 
 def _key(path: Path) -> str:
-    return os.path.abspath(path)
+    return os.path.realpath(path)
 
 
 def _refusal(run_dir: Path, flag: str) -> ConfigError:
@@ -255,11 +255,9 @@ def lock(run_dir: Path) -> None:
     check_not_locked(run_dir, "writing")
     while True:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        if not _flock_exclusive(fd):
             os.close(fd)
-            raise _refusal(run_dir, "writing") from None
+            raise _refusal(run_dir, "writing")
         try:
             current = os.stat(path).st_ino
         except FileNotFoundError:
@@ -273,6 +271,20 @@ def lock(run_dir: Path) -> None:
     _HELD[_key(path)] = fd
     if previous is not None and previous[0] != os.getpid():
         print(f"{run_dir}: taking over the lock of process {previous[0]}, which is gone", flush=True)
+
+
+def _flock_exclusive(fd: int, seconds: float = 0.5) -> bool:
+    """Takes an exclusive lock of ``fd``; False if another process holds it for ``seconds``
+    (a writer holds it for good; :func:`check_not_locked` of another process only for a moment)."""
+    deadline = time.monotonic() + seconds
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
 
 
 def _read_text(path: Path) -> Optional[str]:

@@ -149,19 +149,22 @@ def test_the_overlapped_launcher_starts_the_next_batch_on_the_core_a_worker_free
     script = tmp_path / "fake_batch.py"
     script.write_text(FAKE_BATCH)
     # Batch a: a long worker and a short one (seeds 3 + 2); b starts when a's short one ends.
-    jobs = [([sys.executable, script, tmp_path / "a", "2.5", "0.8"], tmp_path / "a.log"),
-            ([sys.executable, script, tmp_path / "b", "2.5", "2.5"], tmp_path / "b.log")]
+    jobs = [([sys.executable, script, tmp_path / "a", "6", "1.5"], tmp_path / "a.log"),
+            ([sys.executable, script, tmp_path / "b", "6", "6"], tmp_path / "b.log")]
     codes = pinned.launch_overlapped(jobs, cores, nice=7, poll_seconds=0.05)
     assert codes == {str(tmp_path / "a.log"): 0, str(tmp_path / "b.log"): 0}
     a0, a1, b0, b1 = (_records(tmp_path / name) for name in ("a.worker0", "a.worker1", "b.worker0", "b.worker1"))
-    assert a1[-1][0] < b0[0][0] < a0[-1][0] - 1.0  # b started once a's short worker ended
+    a_ends = a0[-1][0]
+    assert a1[-1][0] < b0[0][0] < a_ends  # b started once a's short worker ended
     assert a0[-1][1] == [cores[0]] and a1[-1][1] == [cores[1]] and a0[-1][3] == 7
     assert b0[-1][1] == [cores[1]]  # b's first worker on the core a freed, at nice 7 throughout
     assert all(r[2] == os.SCHED_OTHER and r[3] == 7 for r in b0)
-    # b's second worker on a's busy core: SCHED_IDLE while a's worker runs there, then nice 7
-    while_a = [r for r in b1 if r[0] < a0[-1][0] - 0.2][10:]
-    after_a = [r for r in b1 if r[0] > a0[-1][0] + 0.2]
-    assert while_a and all(r[1] == [cores[0]] and r[2] == os.SCHED_IDLE for r in while_a)
+    # b's second worker on a's busy core: SCHED_IDLE while a's worker runs there (where this
+    # process may take it back), then at nice 7
+    while_a = [r for r in b1 if b1[0][0] + 1.5 < r[0] < a_ends - 0.3]
+    after_a = [r for r in b1 if r[0] > a_ends + 0.5]
+    idle = os.SCHED_IDLE if pinned.can_yield(7) else os.SCHED_OTHER
+    assert while_a and all(r[1] == [cores[0]] and r[2] == idle for r in while_a)
     assert after_a and all(r[1] == [cores[0]] and r[2] == os.SCHED_OTHER and r[3] == 7 for r in after_a)
 
 
@@ -172,19 +175,24 @@ def test_the_overlapped_launcher_counts_a_batch_started_elsewhere(tmp_path):
     script = tmp_path / "fake_batch.py"
     script.write_text(FAKE_BATCH)
     # A batch another command started, one worker left, pinned to the second core.
-    other = subprocess.Popen(["taskset", "-c", str(cores[1]), sys.executable, script, tmp_path / "x", "2.0"])
+    other = subprocess.Popen(["taskset", "-c", str(cores[1]), sys.executable, script, tmp_path / "x", "6"])
     try:
         while not (tmp_path / "x.worker0").exists():
             time.sleep(0.01)
-        job = ([sys.executable, script, tmp_path / "b", "1.0", "2.5"], tmp_path / "b.log")
+        job = ([sys.executable, script, tmp_path / "b", "3.5", "5"], tmp_path / "b.log")
         assert pinned.launch_overlapped([job], cores, nice=7, running_elsewhere=(other.pid,),
                                         poll_seconds=0.05) == {str(tmp_path / "b.log"): 0}
     finally:
         other.wait()
     x, b0, b1 = (_records(tmp_path / name) for name in ("x.worker0", "b.worker0", "b.worker1"))
-    assert b0[-1][1] == [cores[0]] and b1[-1][1] == [cores[1]]
-    assert any(r[2] == os.SCHED_IDLE for r in b1 if r[0] < x[-1][0])
-    assert b1[-1][2] == os.SCHED_OTHER and b1[-1][3] == 7
+    assert b0[-1][1] == [cores[0]] and b0[-1][0] < x[-1][0] - 1.0
+    # b's second worker behind the other batch's, until b's first ends and frees the first core
+    idle = os.SCHED_IDLE if pinned.can_yield(7) else os.SCHED_OTHER
+    behind = [r for r in b1 if b1[0][0] + 1.5 < r[0] < b0[-1][0] - 0.3]
+    moved = [r for r in b1 if r[0] > b0[-1][0] + 0.5]
+    assert behind and all(r[1] == [cores[1]] and r[2] == idle for r in behind)
+    assert moved and all(r[1] == [cores[0]] and r[2] == os.SCHED_OTHER and r[3] == 7 for r in moved)
+    assert all(r[1] == [cores[1]] and r[2] == os.SCHED_OTHER for r in x)  # the other command's batch as it was
 
 
 def test_the_import_check_finds_a_checkout_whose_trainer_does_not_import(tmp_path):
