@@ -72,6 +72,10 @@ def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) ->
     return codes
 
 
+WORKER_MODULE = "stac_brax.workers"  # what train.py --workers runs in each worker process
+ALL_CORES = -1  # the core of a job without workers: it holds every core
+
+
 @dataclasses.dataclass
 class _Batch:
     workers: dict  # live worker pid -> the core it is pinned to
@@ -93,12 +97,13 @@ def launch_overlapped(jobs: list, cores: list, nice: int, running_elsewhere: tup
     core. At most ``len(cores)`` jobs run at once. Every poll re-applies each worker's core and
     priority to all of its threads, so threads XLA starts later follow.
 
-    A job's workers are the Python processes it starts, in the order it started them (train.py
-    starts worker 0, the largest share, first); a job that starts none within ``start_seconds``
-    (a resumed single-process batch) is pinned to one core. ``running_elsewhere``: pids of such
-    jobs that another command started; their workers (or they, if pinned to one core) hold their
-    cores as earlier jobs, and are left as they are. Returns ``{log path: exit code}`` of
-    ``jobs``; a failed job is reported on one line and the queue goes on.
+    A job's workers are the child processes that run :data:`WORKER_MODULE`, in the order it
+    started them (train.py starts worker 0, the largest share, first); a job that starts none
+    within ``start_seconds`` (a resumed single-process batch) holds every core until it ends.
+    ``running_elsewhere``: pids of such jobs that another command started; their workers (or
+    they, if pinned to one core) hold their cores as earlier jobs, and are left as they are.
+    Returns ``{log path: exit code}`` of ``jobs``; a failed job is reported on one line and the
+    queue goes on.
     """
     running = [_Batch(_workers_of(pid)) for pid in running_elsewhere]
     jobs, codes, yielding = list(jobs), {}, can_yield(nice)
@@ -109,7 +114,7 @@ def launch_overlapped(jobs: list, cores: list, nice: int, running_elsewhere: tup
             batch.workers = {pid: core for pid, core in batch.workers.items() if _alive(pid)}
         running = [batch for batch in running if batch.workers or batch.proc]
         _move_to_free_cores(running, cores)
-        free = [core for core in cores if core not in _held(running)]
+        free = [core for core in cores if core not in _held(running, cores)]
         if jobs and free and len(running) < len(cores):
             command, log = jobs.pop(0)
             print(f"cores {all_cores}: {' '.join(str(c) for c in command[1:])}", flush=True)
@@ -117,15 +122,17 @@ def launch_overlapped(jobs: list, cores: list, nice: int, running_elsewhere: tup
             with open(log, "a") as out:
                 proc = subprocess.Popen(["taskset", "-c", all_cores, "nice", "-n", str(nice), *map(str, command)],
                                         stdout=out, stderr=subprocess.STDOUT, env=env)
-            workers = _wait_for_children(proc, start_seconds) or [proc.pid]
-            order = free + _held(running)  # then the busy cores, in the order their jobs started
-            running.append(_Batch({pid: order[i % len(order)] for i, pid in enumerate(workers)}, proc, Path(log)))
+            workers = _wait_for_workers(proc, start_seconds)
+            order = free + _held(running, cores)  # then the busy cores, in the order their jobs started
+            running.append(_Batch({pid: order[i % len(order)] for i, pid in enumerate(workers)}
+                                  or {proc.pid: ALL_CORES}, proc, Path(log)))
             continue
         for i, batch in enumerate(running):
             if batch.proc is not None:
-                earlier = _held(running[:i])
+                earlier = _held(running[:i], cores)
                 for pid, core in batch.workers.items():
-                    _place(pid, core, idle=yielding and core in earlier)
+                    if core != ALL_CORES:
+                        _place(pid, core, idle=yielding and core in earlier)
         time.sleep(poll_seconds)
         for batch in [b for b in running if b.proc is not None and b.proc.poll() is not None]:
             if batch.proc.returncode != 0:
@@ -148,7 +155,7 @@ def _workers_of(pid: int) -> dict:
     itself if it runs alone on one core; empty for anything else (a pid now used by another
     program holds no core)."""
     pinned = {child: _pinned_core(child) for child in _children(pid)}
-    pinned = pinned or ({pid: _pinned_core(pid)} if _runs_python(pid) else {})
+    pinned = pinned or ({pid: _pinned_core(pid)} if "train.py" in _cmdline(pid) else {})
     return {p: core for p, core in pinned.items() if core is not None}
 
 
@@ -158,8 +165,8 @@ def _move_to_free_cores(batches: list, cores: list) -> None:
         if batch.proc is None:
             continue
         for pid, core in batch.workers.items():
-            free = [c for c in cores if c not in _held(batches)]
-            if free and core in _held(batches[:i]):
+            free = [c for c in cores if c not in _held(batches, cores)]
+            if free and core != ALL_CORES and core in _held(batches[:i], cores):
                 batch.workers[pid] = free[0]
 
 
@@ -172,28 +179,32 @@ def _pinned_core(pid: int) -> Optional[int]:
     return next(iter(allowed)) if len(allowed) == 1 else None
 
 
-def _held(batches: list) -> list:
-    """The cores the live workers of ``batches`` are pinned to, in the order the batches started."""
-    return list(dict.fromkeys(core for batch in batches for pid, core in batch.workers.items() if _alive(pid)))
+def _held(batches: list, cores: list) -> list:
+    """The cores the live workers of ``batches`` are pinned to, in the order the batches started
+    (a job without workers holds every core)."""
+    held = [c for batch in batches for pid, core in batch.workers.items() if _alive(pid)
+            for c in (cores if core == ALL_CORES else [core])]
+    return list(dict.fromkeys(held))
 
 
-def _children(pid: int) -> list:
-    """The live child processes of ``pid`` that run this Python (not, say, a ``git`` it runs),
-    oldest first."""
+def _children(pid: int, runs: Optional[str] = WORKER_MODULE) -> list:
+    """The live child processes of ``pid`` whose command line names ``runs`` (None: any),
+    oldest first. train.py starts other short-lived children too (git for provenance, and a
+    Python probe of glfw's library when mujoco is imported)."""
     found = []
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             fields = _stat(int(entry))
-            if fields and int(fields[1]) == pid and fields[0] != "Z" and _runs_python(int(entry)):
+            if fields and int(fields[1]) == pid and fields[0] != "Z" and (runs is None or runs in _cmdline(int(entry))):
                 found.append((int(fields[19]), int(entry)))  # start time in clock ticks, pid
     return [child for _, child in sorted(found)]
 
 
-def _runs_python(pid: int) -> bool:
+def _cmdline(pid: int) -> str:
     try:
-        return os.path.realpath(f"/proc/{pid}/exe") == os.path.realpath(sys.executable)
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").replace("\0", " ")
     except OSError:
-        return False
+        return ""
 
 
 def _stat(pid: int) -> Optional[list]:
@@ -210,7 +221,7 @@ def _alive(pid: int) -> bool:
     return fields is not None and fields[0] != "Z"
 
 
-def _wait_for_children(proc: subprocess.Popen, seconds: float, settle_seconds: float = 1.0) -> list:
+def _wait_for_workers(proc: subprocess.Popen, seconds: float, settle_seconds: float = 1.0) -> list:
     """The worker processes ``proc`` starts (empty if it ends, or starts none within ``seconds``)."""
     deadline = time.monotonic() + seconds
     while proc.poll() is None and time.monotonic() < deadline:

@@ -108,9 +108,10 @@ def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
     assert (tmp_path / "both.log").read_text().strip() == str(pinned.usable_cores())
 
 
-# A stand-in for train.py --workers: starts one child per duration, each logging its core,
-# scheduling policy and nice value until it ends, and waits for them.
-FAKE_WORKER = """
+# A stand-in for train.py --workers: runs a short-lived Python child first (as mujoco's glfw
+# probe does), then starts one worker per duration, each logging its core, scheduling policy
+# and nice value until it ends, and waits for them.
+FAKE_WORKER = f"""# stands in for {pinned.WORKER_MODULE}
 import json, os, sys, time
 end = time.time() + float(sys.argv[2])
 with open(sys.argv[1], "a") as f:
@@ -122,6 +123,7 @@ with open(sys.argv[1], "a") as f:
 """
 FAKE_BATCH = f"""
 import subprocess, sys
+subprocess.run([sys.executable, "-c", "import time; time.sleep(0.5)"])
 out, durations = sys.argv[1], sys.argv[2:]
 children = [subprocess.Popen([sys.executable, "-c", {FAKE_WORKER!r}, f"{{out}}.worker{{i}}", d])
             for i, d in enumerate(durations)]
