@@ -17,7 +17,7 @@ through a queue, one pinned to each core, XLA single-threaded, at ``--nice``
 of the time: for a batch that must finish before its machine, and the resume
 state on it, is gone. The next batch starts as soon as the smaller worker ends,
 its larger worker on the freed core and its smaller one on the busy core at
-SCHED_IDLE until the earlier batch ends (benchmarks/pinned.py), so no core
+SCHED_IDLE (about a sixth of it) until the earlier batch ends (benchmarks/pinned.py), so no core
 idles between batches; batches that another command runs count as earlier ones. A batch
 with a ``summary.json`` is done and skipped; one with a resume state continues
 with ``--resume``; one that another live process is writing is skipped. Stop the command at any time (its batches

@@ -91,10 +91,10 @@ def launch_overlapped(jobs: list, cores: list, nice: int, running_elsewhere: tup
     Five seeds over two workers split 3 + 2, so a batch's second worker ends about a third of
     the batch before its first, and its core would idle. Here the next job starts then: its
     first (largest) workers go to the free cores, its others to busy cores, where they run at
-    SCHED_IDLE (only in time the earlier job's worker leaves unused, so the earlier job ends as
-    soon as it would alone) until a core is free for them, and then at ``nice``. Without the
-    right to leave SCHED_IDLE (:func:`can_yield`) they run at ``nice`` throughout, sharing the
-    core. At most ``len(cores)`` jobs run at once. Every poll re-applies each worker's core and
+    SCHED_IDLE until a core is free for them, and then at ``nice``. Linux weighs SCHED_IDLE at 3
+    against 15 for nice 19, so beside a nice-19 worker such a worker gets about a sixth of the
+    core (measured: 16%) and the earlier job most of it. Without the right to leave SCHED_IDLE
+    (:func:`can_yield`) they run at ``nice`` throughout, sharing the core evenly. At most ``len(cores)`` jobs run at once. Every poll re-applies each worker's core and
     priority to all of its threads, so threads XLA starts later follow.
 
     A job's workers are the child processes that run :data:`WORKER_MODULE`, in the order it
