@@ -250,8 +250,14 @@ def lock(run_dir: Path) -> None:
     left by a process that has ended is taken over, saying so; a live one's is refused.
     """
     path = Path(run_dir) / LOCK_FILE
-    if _key(path) in _HELD:
-        return
+    held = _HELD.get(_key(path))
+    if held is not None:
+        try:
+            if os.stat(path).st_ino == os.fstat(held).st_ino:
+                return
+        except FileNotFoundError:
+            pass
+        os.close(_HELD.pop(_key(path)))  # its directory was removed and made again (--overwrite)
     check_not_locked(run_dir, "writing")
     while True:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)

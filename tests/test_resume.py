@@ -406,3 +406,20 @@ def test_saving_and_resuming_a_big_state_hold_one_copy_of_it(tmp_path):
     # and its device copy: 1.5 states, 0.5 above the state saved.
     assert save_extra < 0.25 * state_mib, (state_mib, save_extra)
     assert resume_extra < 0.7 * state_mib, (state_mib, resume_extra)
+
+
+def test_a_directory_removed_and_made_again_is_locked_again(tmp_path):
+    """A process that locked a run directory, removed it and made it again (as --overwrite does)
+    takes a new lock, so that other processes are still refused."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    run_io.lock(run_dir)
+    shutil.rmtree(run_dir)
+    run_dir.mkdir()
+    run_io.lock(run_dir)
+    assert run_io.lock_owner(run_dir)[0] == os.getpid()
+    probe = subprocess.run([sys.executable, "-c", f"from stac_brax import run_io; run_io.lock({str(run_dir)!r})"],
+                           capture_output=True, text=True)
+    assert probe.returncode != 0 and f"still being written by process {os.getpid()}" in probe.stderr
+    run_io.unlock(run_dir)
+    assert not (run_dir / run_io.LOCK_FILE).exists()
