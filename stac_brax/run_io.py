@@ -213,7 +213,7 @@ def check_not_locked(run_dir: Path, flag: str) -> None:
                               f"remove {path}")
         # A live pid alone refuses too: a writer of an earlier version holds no file lock.
         if pid != os.getpid() and alive(pid):
-            raise ConfigError(f"{flag} {run_dir}: still being written by process {pid}; stop it or wait for it to end")
+            raise _refusal(run_dir, flag)
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
