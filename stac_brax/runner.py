@@ -247,11 +247,10 @@ def compile_announced(setup: Setup, announce: bool = True, specs: Optional[list]
         fields["beta_auto"] = cfg.beta_is_auto  # a numeric beta is traced; the rule is compiled in
         if cfg.beta_is_bandit:
             fields["beta_bandit"] = True
-    if not cfg.beta_is_auto:  # the rule's settings matter only where it runs
-        for name in ("beta_auto_rate", "beta_auto_down", "beta_auto_max", "beta_auto_window"):
-            fields.pop(name)
-    if not cfg.beta_is_bandit:
-        fields.pop("beta_bandit_arms")
+    for rule, names in config_lib.BETA_RULE_OPTIONS.items():  # a rule's settings matter only where it runs
+        if cfg.beta != rule:
+            for name in names:
+                fields.pop(name)
     key = compile_cache.program_key(fields, PROGRAM_NEUTRAL_FIELDS)
     if announce:
         last = compile_cache.last_seconds(key)
