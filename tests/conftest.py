@@ -85,15 +85,18 @@ def without_timings(rows):
 @contextlib.contextmanager
 def snapshot_checkpoint(env_steps: int, snapshot: Path):
     """Inside the block, copies the run directory to ``snapshot`` when its checkpoint at
-    ``env_steps`` is written: what a kill just after that checkpoint leaves behind."""
+    ``env_steps`` is written: what a kill just after that checkpoint leaves behind.
+    Yields the list of the transition counts at which checkpoints were written."""
     from stac_brax import run_io
 
     original = run_io.save_run_state
+    saves = []
 
     def save_and_snapshot(path, loop_state, progress):
         original(path, loop_state, progress)
+        saves.append(progress["env_steps"])
         if progress["env_steps"] == env_steps:
             shutil.copytree(Path(path).parent, snapshot)
 
     with mock.patch.object(run_io, "save_run_state", save_and_snapshot):
-        yield
+        yield saves

@@ -119,19 +119,10 @@ SCRIPT = textwrap.dedent("""
     setup = runner.prepare(cfg)
     sharded = runner.compile_run(setup)
     # The sharded batch, its resume file copied at 1000 steps, then resumed from the copy.
-    import shutil
     from pathlib import Path
-    from stac_brax import run_io
-    save = run_io.save_run_state
-
-    def save_and_snapshot(path, loop_state, progress):
-        save(path, loop_state, progress)
-        if progress["env_steps"] == 1000:
-            shutil.copytree(Path(path).parent, sys.argv[1] + "-at1000")
-
-    run_io.save_run_state = save_and_snapshot
-    a = runner.train(cfg, out=sys.argv[1], setup=setup, compiled=sharded, progress=False)
-    run_io.save_run_state = save
+    from tests.conftest import snapshot_checkpoint
+    with snapshot_checkpoint(1000, Path(sys.argv[1] + "-at1000")):
+        a = runner.train(cfg, out=sys.argv[1], setup=setup, compiled=sharded, progress=False)
     resumed = runner.train(cfg, setup=setup, compiled=sharded, progress=False, resume=sys.argv[1] + "-at1000")
     leaves = jax.tree_util.tree_leaves(a.loop_state.replace(env_steps=None))
     plain = runner.compile_run(setup, devices=jax.devices()[:1])

@@ -15,7 +15,7 @@ import pytest
 
 from stac_brax import provenance, run_io, runner
 from stac_brax.config import ConfigError
-from tests.conftest import TINY, without_timings
+from tests.conftest import TINY, snapshot_checkpoint, without_timings
 from tests.test_cli import ROOT, run_cli
 
 CHECKPOINT_EVERY = 800  # checkpoints at 800, 1600, 2400, 3000; evals at 1000, 2000, 3000
@@ -31,23 +31,13 @@ def tiny_flags(cfg=TINY, **overrides):
 
 
 def test_resume_from_a_mid_run_snapshot_equals_the_uninterrupted_run(tiny_setup, tiny_compiled, tiny_run,
-                                                                       tmp_path, monkeypatch):
+                                                                       tmp_path):
     # Keep the checkpoint written at 1600 transitions: what a kill between the
     # checkpoints at 1600 and 2400 leaves behind.
     snapshot = tmp_path / "interrupted"
-    saves = []
-    original = run_io.save_run_state
-
-    def save_and_snapshot(path, loop_state, progress):
-        original(path, loop_state, progress)
-        saves.append(progress["env_steps"])
-        if progress["env_steps"] == 1600:
-            shutil.copytree(Path(path).parent, snapshot)
-
-    monkeypatch.setattr(run_io, "save_run_state", save_and_snapshot)
     cfg = TINY.__class__(**{**TINY.__dict__, "checkpoint_every": CHECKPOINT_EVERY})
-    full = runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=tiny_setup, compiled=tiny_compiled)
-    monkeypatch.setattr(run_io, "save_run_state", original)
+    with snapshot_checkpoint(1600, snapshot) as saves:
+        full = runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=tiny_setup, compiled=tiny_compiled)
     assert saves == [800, 1600, 2400, 3000]
     assert without_timings(full.rows) == without_timings(tiny_run.rows)  # checkpointing changes nothing
     # The kill came after the eval at 2000 was written: a row newer than the checkpoint.
