@@ -2,7 +2,8 @@
 
 A run directory holds:
   config.json     the resolved Config (every preset filled in)
-  metrics.csv     one row per evaluation (columns: METRIC_COLUMNS)
+  metrics.csv     one row per evaluation: env_steps, the evaluation's and the last chunk's
+                  metrics, cumulative seconds (docs/usage.md#run-directory lists them)
   summary.json    final return, throughput, time split, compile times
   checkpoint.msgpack  the final TrainState (flax serialization)
   resume.npz      the whole loop state + progress, for --resume (earlier versions: resume.msgpack)
