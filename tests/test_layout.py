@@ -79,3 +79,37 @@ def test_the_distribution_installs_one_top_level_name_and_the_console_script():
     assert all(p == "stac_brax" or p.startswith("stac_brax.") for p in setuptools["packages"])
     assert setuptools["package-dir"] == {"stac_brax.envs": "envs"}
     assert project["project"]["scripts"] == {"stac-train": "stac_brax.cli:main"}
+
+
+# What a run directory writes that is state, not results: each may be as large as a replay buffer.
+STATE_FILES = ("resume.npz", "resume.msgpack", "worker0.resume.npz", "checkpoint.msgpack", "lock",
+               ".resume.npz.k2x8_f.tmp", ".checkpoint.msgpack.a1b2c3.tmp", "worker1.log", "seed0/resume.npz",
+               "seed0/.resume.npz.q9z1.tmp")
+MAX_TRACKED_BYTES = 2 * 1024 * 1024  # the largest committed figure is about 150 kB
+
+
+def _git(*args):
+    import subprocess
+
+    try:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def test_run_state_under_results_is_never_committed():
+    if _git("rev-parse", "--git-dir") is None:
+        return  # not a git checkout (an unpacked sdist): nothing to commit from
+    paths = [f"results/runs/some-batch/{name}" for name in STATE_FILES]
+    ignored = set(_git("check-ignore", "--no-index", *paths).split())
+    assert ignored == set(paths), sorted(set(paths) - ignored)
+
+
+def test_no_tracked_file_is_large():
+    listing = _git("ls-files", "-z")
+    if listing is None:
+        return
+    sizes = {name: (ROOT / name).stat().st_size for name in listing.split("\0") if name and (ROOT / name).is_file()}
+    assert sizes, "git ls-files listed nothing"
+    large = {name: size for name, size in sizes.items() if size > MAX_TRACKED_BYTES}
+    assert large == {}, large
