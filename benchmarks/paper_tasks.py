@@ -6,6 +6,7 @@
     python benchmarks/paper_tasks.py --study beta  # --beta auto and beta 0 beside Table 5's beta
     python benchmarks/paper_tasks.py --study bandit  # --beta bandit beside them
     python benchmarks/paper_tasks.py --study beta campaign --workers 2  # one queue, in this order
+    python benchmarks/paper_tasks.py --per_seed --only humanoid ant  # each seed its own process
 
 Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
 program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
@@ -23,6 +24,18 @@ with a ``summary.json`` is done and skipped; one with a resume state continues
 with ``--resume``; one that another live process is writing is skipped. Stop the command at any time (its batches
 keep their last checkpoint, every ``checkpoint_every`` transitions) and run it
 again to continue.
+
+``--per_seed`` trains each seed of a batch that is not done as its own
+``train.py --seed k`` process into ``<batch>/seed<k>`` (the program and random
+keys the seed has inside the batch), one per core, each with its own resume
+state, and writes the batch's ``config.json``, ``summary.json`` and
+``learning_curves.png`` when its last seed ends. A seed then needs a machine
+for its own training time only, not the batch's. The next seed is picked when
+a core frees, so seeds that another command trains are left to it, and one
+such queue per core (``taskset -c 1 python benchmarks/paper_tasks.py
+--per_seed``) cooperates with the others. A batch that has seeds trained this
+way is never restarted whole (its state is ``seeds``): without ``--per_seed``
+it is skipped.
 
 ``--study beta`` runs the adaptive-pessimism batches instead: STAC with
 ``--beta auto`` and with ``--beta 0`` on hopper, halfcheetah and
@@ -50,6 +63,7 @@ sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 import argparse
 import dataclasses
+import json
 import socket
 from pathlib import Path
 from typing import Optional
@@ -59,6 +73,7 @@ import numpy as np
 from benchmarks.pinned import launch_all, launch_overlapped, trainer_import_error, usable_cores
 from stac_brax import run_io
 from stac_brax.config import ConfigError
+from stac_brax.workers import final_returns
 
 ROOT = Path(__file__).resolve().parents[1]
 SEEDS = 5
@@ -107,12 +122,23 @@ class Batch:
         resume state (a resume keeps the split the batch started with)."""
         if has_resume_state(directory):
             return [sys.executable, ROOT / "train.py", "--resume", directory, "--no_progress"]
+        return [*self._training(), "--seeds", str(SEEDS), *(["--workers", str(workers)] if workers > 1 else []),
+                "--out", directory, "--overwrite", "--no_progress"]
+
+    def seed_command(self, directory: Path, seed: int) -> list:
+        """The train.py command of one seed of the batch as its own process, into ``<directory>/seed<seed>``,
+        or its resume if it left a resume state. The seed trains with the program and the random keys it
+        has inside the batch (a ``--workers`` worker with one seed runs the same)."""
+        d = seed_dir(directory, seed)
+        if run_io.existing_resume_path(d / run_io.RESUME_FILE):
+            return [sys.executable, ROOT / "train.py", "--resume", d, "--no_progress"]
+        return [*self._training(), "--seed", str(seed), "--out", d, "--overwrite", "--no_progress"]
+
+    def _training(self) -> list:
         task = self.task
         return [sys.executable, ROOT / "train.py", "--env", task.env, "--algo", self.algo, *self.flags,
-                "--seeds", str(SEEDS), "--num_envs", "16", "--total_steps", str(task.total_steps),
-                "--buffer_size", str(task.total_steps), "--eval_every", str(task.eval_every),
-                *(["--workers", str(workers)] if workers > 1 else []),
-                "--out", directory, "--overwrite", "--no_progress"]
+                "--num_envs", "16", "--total_steps", str(task.total_steps),
+                "--buffer_size", str(task.total_steps), "--eval_every", str(task.eval_every)]
 
 
 CAMPAIGN = tuple(Batch(task, algo) for task in TASKS for algo in ALGOS)
@@ -136,8 +162,9 @@ def has_resume_state(directory: Path) -> bool:
 
 
 def state(directory: Path) -> str:
-    """``done``, ``running`` (another live process writes it), ``resumable``, ``started`` (metrics,
-    no resume state: it restarts) or ``new``."""
+    """``done``, ``running`` (another live process writes it, or one of its seeds), ``resumable``,
+    ``seeds`` (a seed finished or resumable on its own: only ``--per_seed`` continues it),
+    ``started`` (metrics, no resume state: it restarts) or ``new``."""
     if (directory / "summary.json").exists():
         return "done"
     try:
@@ -146,7 +173,61 @@ def state(directory: Path) -> str:
         return "running"
     if has_resume_state(directory):
         return "resumable"
+    seeds = [seed_state(directory, s) for s in range(SEEDS)]
+    if "running" in seeds:
+        return "running"
+    if any(s in ("done", "resumable") for s in seeds):
+        return "seeds"  # restarting the batch would delete them: --per_seed trains the rest
     return "started" if any(directory.glob("seed*/metrics.csv")) else "new"
+
+
+def seed_dir(directory: Path, seed: int) -> Path:
+    return Path(directory) / f"seed{seed}"
+
+
+def seed_state(directory: Path, seed: int, total_steps: Optional[int] = None) -> str:
+    """One seed's state inside a batch: ``done`` (its summary.json, at ``total_steps`` when given),
+    ``running`` (a live process writes it), ``resumable`` (its own resume state) or ``todo``."""
+    d = seed_dir(directory, seed)
+    summary = d / "summary.json"
+    if summary.is_file() and (total_steps is None or
+                              json.loads(summary.read_text()).get("env_steps", 0) >= total_steps):
+        return "done"
+    try:
+        run_io.check_not_locked(d, "")
+    except ConfigError:
+        return "running"
+    return "resumable" if run_io.existing_resume_path(d / run_io.RESUME_FILE) else "todo"
+
+
+def per_seed_jobs(batch: Batch, out: Path, logs: Path) -> list:
+    """``(command, log path)`` for each seed of ``batch`` still to train as its own process
+    (none for a batch that is done, or that one process or a batch-wide resume state holds; seeds that
+    other processes train are left to them)."""
+    d = batch.run_dir(out)
+    try:
+        run_io.check_not_locked(d, "")
+    except ConfigError:
+        return []
+    if (d / "summary.json").exists() or has_resume_state(d):
+        return []
+    return [(batch.seed_command(d, s), Path(logs) / f"{d.name}-seed{s}.log") for s in range(SEEDS)
+            if seed_state(d, s, batch.task.total_steps) in ("todo", "resumable")]
+
+
+def finish(batch: Batch, out: Path) -> Optional[dict]:
+    """Writes the batch's config.json, summary.json and learning_curves.png once every seed is done
+    (each trained in its own process); returns the summary, or None while a seed is not done."""
+    from stac_brax import sweep, workers
+
+    d = batch.run_dir(out)
+    if (d / "summary.json").exists() or any(seed_state(d, s, batch.task.total_steps) != "done"
+                                            for s in range(SEEDS)):
+        return None
+    # The batch's config is its seeds' with the seed range in place of one seed, as --seeds 5 writes it.
+    cfg = dataclasses.replace(run_io.load_config(seed_dir(d, 0)), seed=0, seeds=SEEDS, out=str(d), workers="1")
+    run_io.write_json(d / "config.json", cfg.to_dict())
+    return workers.write_batch_summary(cfg, d, sweep.runs(cfg), concurrent=False)
 
 
 def progress(directory: Path) -> Optional[dict]:
@@ -195,6 +276,50 @@ def status_table(batches, out: Path) -> str:
     return "\n".join(lines)
 
 
+def per_seed(batches: list, out: Path, logs: Path, cores: list, nice: int, poll_seconds: float = 5.0) -> int:
+    """The ``--per_seed`` queue: every seed left of ``batches``, one process per core; each batch is
+    finished as its last seed ends. Returns the exit code: 1 if a seed's process failed.
+
+    The next seed is chosen when a core frees, from the files as they are then, so seeds that
+    another command (another queue, or train.py by hand) trains meanwhile are left to it, and
+    one queue per core may run side by side. A seed whose process failed is not retried.
+    """
+    owner = {}  # log path -> batch, of the seeds this queue started
+
+    def next_seed():
+        for batch in batches:
+            for command, log in per_seed_jobs(batch, out, logs):
+                if str(log) not in owner:
+                    owner[str(log)] = batch
+                    return command, log
+        return None
+
+    def seeds():
+        while (job := next_seed()) is not None:
+            yield job
+
+    if any(per_seed_jobs(batch, out, logs) for batch in batches) and (why := trainer_import_error(ROOT)):
+        raise SystemExit(why)
+
+    def finish_batch(batch: Batch) -> None:
+        summary = finish(batch, out)
+        if summary is not None:
+            mean, std = final_returns(summary)
+            print(f"{batch.run_dir(out).name}: done, final eval return {mean:.1f} +- {std:.1f}", flush=True)
+
+    def on_exit(log: Path, code: int) -> None:
+        if code == 0:
+            finish_batch(owner[str(log)])
+
+    for batch in batches:
+        finish_batch(batch)  # its seeds may all have ended before this queue
+    codes = launch_all(seeds(), cores, nice, poll_seconds, on_exit=on_exit)
+    for batch in batches:
+        finish_batch(batch)  # a seed another command trained may have ended last
+    print(status_table(batches, out))
+    return 1 if any(codes.values()) else 0
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--only", nargs="+", metavar="TASK", choices=[t.name for t in TASKS],
@@ -209,6 +334,10 @@ def main():
                    help="worker processes per new batch, each pinned to its own core (train.py --workers); "
                         "a batch then ends sooner; with one worker per core the next batch starts on the "
                         "first core a batch frees")
+    p.add_argument("--per_seed", action="store_true",
+                   help="train each seed not yet done as its own train.py --seed process into <batch>/seed<k>, "
+                        "one per core, each with its own resume state; a batch's summary is written when its "
+                        "last seed ends (for batches longer than a machine keeps their resume state)")
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "runs"))
     p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
@@ -223,12 +352,15 @@ def main():
     if args.status:
         print(status_table(batches, out))
         return
+    if args.per_seed:
+        sys.exit(per_seed(batches, out, Path(args.logs), cores, args.nice))
     jobs = []
     for batch in batches:
         d = batch.run_dir(out)
         now = state(d)
-        if now in ("done", "running"):
-            print(f"{d.name}: {now}, skipped", flush=True)
+        if now in ("done", "running", "seeds"):
+            why = "; its seeds trained on their own: --per_seed trains the rest" if now == "seeds" else ""
+            print(f"{d.name}: {now}, skipped{why}", flush=True)
             continue
         jobs.append((batch.command(d, args.workers), Path(args.logs) / f"{d.name}.log"))
     if jobs and (why := trainer_import_error(ROOT)):

@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 from stac_brax.workers import usable_cores, xla_flags_for
 
@@ -40,27 +40,37 @@ def trainer_import_error(root: Path) -> Optional[str]:
             f"; `pip install -e {root}` installs this checkout")
 
 
-def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) -> dict:
+def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0,
+               on_exit: Optional[Callable[[Path, int], None]] = None) -> dict:
     """Runs ``(command, log path)`` jobs, one per entry of ``cores`` at a time, each pinned to it.
 
-    ``cores``: core ids, or core lists as ``taskset -c`` takes them (``"0,1"``) for a job that
-    spreads over several cores.
+    ``jobs``: any iterable, read one job at a time as a core frees (a generator may decide the
+    next job then). ``cores``: core ids, or core lists as ``taskset -c`` takes them (``"0,1"``)
+    for a job that spreads over several cores. ``on_exit(log path, exit code)`` is called as
+    each job ends.
 
     Output of each job is appended to its log. Returns ``{log path: exit code}``; a failed job
     is reported on one line and the queue goes on.
     """
-    jobs, free, running, codes = list(jobs), list(cores), {}, {}
+    pending, free, running, codes = iter(jobs), list(cores), {}, {}
     env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
-    while jobs or running:
-        while jobs and free:
+    more = True
+    while more or running:
+        while more and free:
+            job = next(pending, None)
+            if job is None:
+                more = False
+                break
             core = free.pop(0)
-            command, log = jobs.pop(0)
+            command, log = job
             print(f"core {core}: {' '.join(str(c) for c in command[1:])}", flush=True)
             Path(log).parent.mkdir(parents=True, exist_ok=True)
             with open(log, "a") as out:
                 proc = subprocess.Popen(["taskset", "-c", str(core), "nice", "-n", str(nice), *map(str, command)],
                                         stdout=out, stderr=subprocess.STDOUT, env=env)
             running[core] = (proc, log)
+        if not running:
+            break
         time.sleep(poll_seconds)
         for core, (proc, log) in list(running.items()):
             if proc.poll() is not None:
@@ -69,6 +79,8 @@ def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0) ->
                 codes[str(log)] = proc.returncode
                 del running[core]
                 free.append(core)
+                if on_exit is not None:
+                    on_exit(Path(log), proc.returncode)
     return codes
 
 

@@ -306,15 +306,25 @@ def write_report(paths, out: Path, paper: bool = False) -> list:
 
 
 def provenance_text(paths) -> str:
-    """Where the runs under ``paths`` came from (their provenance.json), and whether their commits differ."""
+    """Where the runs under ``paths`` came from (their provenance.json), and whether their commits differ.
+
+    A batch's runs that trained in processes of their own (``<batch>/seed<k>/provenance.json``)
+    are listed under the batch, each with its own segments.
+    """
     lines, commits = [], set()
     for path in map(Path, paths):
         segments = provenance.read(path) or provenance.read(path.parent)
+        own = {run.name: provenance.read(run) for run in sorted(path.iterdir())
+               if run.is_dir() and provenance.read(run)} if path.is_dir() else {}
         lines.append(f"{path}:")
-        if not segments:
+        if not segments and not own:
             lines.append("  no provenance.json (written by versions before it existed)")
         for line in provenance.describe(segments).splitlines():
             lines.append(f"  {line}")
+        for name, run_segments in own.items():
+            lines.append(f"  {name}, trained in its own process:")
+            lines.extend(f"    {line}" for line in provenance.describe(run_segments).splitlines())
+            commits.update(s.get("commit") for s in run_segments)
         commits.update(s.get("commit") for s in segments)
     if len(commits) > 1:
         lines.append(f"note: these runs come from {len(commits)} different commits")

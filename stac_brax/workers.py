@@ -246,32 +246,55 @@ def _failure(run_dir: Path, index: int, code: int, share: list) -> str:
             f"its last checkpoint: python train.py --resume {run_dir}")
 
 
-def _finish(cfg: Config, run_dir: Path, specs: list, diverged: dict, progress: bool) -> dict:
-    """The batch's summary.json and learning_curves.png from the runs' own summaries."""
+def write_batch_summary(cfg: Config, run_dir: Path, specs: list, diverged: Optional[dict] = None,
+                        concurrent: bool = True) -> dict:
+    """Writes the batch's summary.json and learning_curves.png from its runs' own summaries; returns the summary.
+
+    ``cfg``: the batch's config; ``specs``: its runs (:func:`sweep.runs`), each in ``run_dir/<label>``.
+    ``concurrent``: whether the runs trained at the same time (then the batch gets an
+    ``env_steps_per_second`` over all of them); runs trained one after another, as separate
+    processes, get none. Raises FloatingPointError when no run wrote a summary.
+    """
     from stac_brax import report
 
+    diverged = diverged or {}
     per_run = [json.loads((run_dir / spec.label / "summary.json").read_text()) for spec in specs
                if (run_dir / spec.label / "summary.json").is_file()]
-    for index, message in sorted(diverged.items()):
-        print(f"worker {index}: {message}", flush=True)
     if not per_run:
         raise FloatingPointError(f"every run diverged; first: {next(iter(diverged.values()), 'no summary written')}")
     labels = [s["label"] for s in per_run if "diverged" in s]
     labels += [spec.label for spec in specs if not (run_dir / spec.label / "summary.json").is_file()]
     timing = {name: max(s[name] for s in per_run) for name in ("compile_seconds", "train_seconds", "eval_seconds")}
-    summary = {"runs": len(specs), "workers": int(cfg.workers), "env_steps": cfg.total_steps, **timing,
-               "env_steps_per_second": round(len(specs) * cfg.total_steps / max(timing["train_seconds"], 1e-9), 1),
-               "diverged": sorted(labels), "per_run": per_run}
+    summary = {"runs": len(specs), "workers": int(cfg.workers) if concurrent else len(specs),
+               "env_steps": cfg.total_steps, **timing}
+    if concurrent:
+        summary["env_steps_per_second"] = round(len(specs) * cfg.total_steps / max(timing["train_seconds"], 1e-9), 1)
+    summary.update({"diverged": sorted(labels), "per_run": per_run})
     run_io.write_json(run_dir / "summary.json", summary)
-    provenance.end_segment(run_dir, cfg.total_steps)
     report.plot_batch(run_dir, run_dir / "learning_curves.png")
+    return summary
+
+
+def final_returns(summary: dict) -> tuple:
+    """Mean and std over the batch's runs that did not diverge of their final eval return."""
+    finals = [s["final_eval_return"] for s in summary["per_run"]
+              if "diverged" not in s and s["final_eval_return"] is not None]
+    mean = sum(finals) / len(finals) if finals else math.nan
+    std = math.sqrt(sum((x - mean) ** 2 for x in finals) / len(finals)) if finals else math.nan
+    return mean, std
+
+
+def _finish(cfg: Config, run_dir: Path, specs: list, diverged: dict, progress: bool) -> dict:
+    """The batch's summary.json and learning_curves.png from the runs' own summaries."""
+    for index, message in sorted(diverged.items()):
+        print(f"worker {index}: {message}", flush=True)
+    summary = write_batch_summary(cfg, run_dir, specs, diverged)
+    provenance.end_segment(run_dir, cfg.total_steps)
     if progress:
-        finals = [s["final_eval_return"] for s in per_run if "diverged" not in s and s["final_eval_return"] is not None]
-        mean = sum(finals) / len(finals) if finals else math.nan
-        std = math.sqrt(sum((x - mean) ** 2 for x in finals) / len(finals)) if finals else math.nan
+        mean, std = final_returns(summary)
         print(f"done: {cfg.total_steps} transitions x {len(specs)} runs on {cfg.workers} workers, final eval return "
-              f"{mean:.1f} +- {std:.1f}; slowest worker: compile {timing['compile_seconds']:.0f}s, train "
-              f"{timing['train_seconds']:.0f}s ({summary['env_steps_per_second']:.0f} env-steps/s in all); "
+              f"{mean:.1f} +- {std:.1f}; slowest worker: compile {summary['compile_seconds']:.0f}s, train "
+              f"{summary['train_seconds']:.0f}s ({summary['env_steps_per_second']:.0f} env-steps/s in all); "
               f"run directory {run_dir}", flush=True)
     return summary
 

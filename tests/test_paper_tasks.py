@@ -210,3 +210,75 @@ def test_the_import_check_finds_a_checkout_whose_trainer_does_not_import(tmp_pat
     why = pinned.trainer_import_error(tmp_path)
     assert why.startswith(f"train.py cannot import the trainer from {tmp_path}: ImportError")
     assert "not_installed_here" in why and f"pip install -e {tmp_path}" in why
+
+
+def _finished_seed(batch_dir, seed, total_steps=300_000):
+    """A seed trained as its own process: config.json, metrics.csv and summary.json, as train.py --seed writes them."""
+    from stac_brax.config import Config
+
+    d = batch_dir / f"seed{seed}"
+    _write_seed(batch_dir, seed, [100.0 + seed, 200.0 + seed], steps_per_eval=total_steps // 2)
+    cfg = Config(env="hopper", algo="stac", seed=seed, total_steps=total_steps, out=str(d)).resolved(action_size=3)
+    run_io.write_json(d / "config.json", cfg.to_dict())
+    run_io.write_json(d / "summary.json", {"label": f"seed{seed}", "seed": seed, "env_steps": total_steps,
+                                           "final_eval_return": 200.0 + seed, "compile_seconds": 1.0 + seed,
+                                           "train_seconds": 10.0 * (seed + 1), "eval_seconds": 2.0})
+
+
+def test_per_seed_jobs_train_only_the_seeds_left_and_finish_the_batch(tmp_path, monkeypatch):
+    import json
+
+    batch = paper_tasks.CAMPAIGN[0]  # hopper STAC
+    d = batch.run_dir(tmp_path / "runs")
+    logs = tmp_path / "logs"
+    # seed 0 finished, seed 1 has a resume state, seed 2 is another live process's, seeds 3-4 are stale
+    _finished_seed(d, 0)
+    (d / "seed1").mkdir(parents=True)
+    (d / "seed1" / run_io.RESUME_FILE).write_bytes(b"")
+    (d / "seed2").mkdir()
+    (d / "seed2" / run_io.LOCK_FILE).write_text(f"{os.getppid()}@{socket.gethostname()}\n")
+    _write_seed(d, 3, [5.0])
+    assert [paper_tasks.seed_state(d, s, 300_000) for s in range(5)] == ["done", "resumable", "running", "todo", "todo"]
+    assert paper_tasks.state(d) == "running"
+    (d / "seed2" / run_io.LOCK_FILE).unlink()
+    assert paper_tasks.state(d) == "seeds"  # never restarted whole: that would delete seed 0
+
+    jobs = paper_tasks.per_seed_jobs(batch, tmp_path / "runs", logs)
+    assert [log.name for _, log in jobs] == [f"hopper-stac-300k-seed{s}.log" for s in (1, 2, 3, 4)]
+    assert [str(c) for c in jobs[0][0][2:]] == ["--resume", str(d / "seed1"), "--no_progress"]
+    args = build_parser().parse_args([str(c) for c in jobs[1][0][2:]])
+    assert (args.env, args.algo, args.seed, args.seeds, args.out) == ("hopper", "stac", 2, 1, str(d / "seed2"))
+    assert (args.total_steps, args.buffer_size, args.num_envs, args.eval_every, args.overwrite) == (300_000, 300_000, 16, 5000, True)
+    # a batch-wide resume state or lock belongs to one process: no seed is split off it
+    (d / run_io.RESUME_FILE).write_bytes(b"")
+    assert paper_tasks.per_seed_jobs(batch, tmp_path / "runs", logs) == []
+    (d / run_io.RESUME_FILE).unlink()
+
+    # The queue: each seed's process (a stand-in that writes what train.py --seed writes) ends,
+    # and the batch is finished after the last one.
+    script = ("import sys; sys.path.insert(0, {tests!r}); from pathlib import Path; import test_paper_tasks as t; "
+              "t._finished_seed(Path({d!r}), {seed})")
+
+    def seed_command(self, directory, seed):
+        return [sys.executable, "-c", script.format(tests=str(REPO / "tests"), d=str(directory), seed=seed)]
+
+    monkeypatch.setattr(paper_tasks.Batch, "seed_command", seed_command)
+    monkeypatch.setattr(paper_tasks, "trainer_import_error", lambda root: None)
+    assert not (d / "summary.json").exists()
+    code = paper_tasks.per_seed([batch, paper_tasks.CAMPAIGN[1]], tmp_path / "runs", logs,
+                                pinned.usable_cores()[:1], nice=5, poll_seconds=0.05)
+    summary = json.loads((d / "summary.json").read_text())
+    assert code == 0 and paper_tasks.state(d) == "done"
+    assert [s["label"] for s in summary["per_run"]] == [f"seed{s}" for s in range(5)]
+    assert summary["runs"] == summary["workers"] == 5 and "env_steps_per_second" not in summary
+    assert summary["train_seconds"] == 50.0 and summary["diverged"] == []
+    config = run_io.load_config(d)
+    assert (config.seed, config.seeds, config.out, config.env, config.total_steps) == (0, 5, str(d), "hopper", 300_000)
+    assert (d / "learning_curves.png").stat().st_size > 0
+    # SAC's batch had no seed done: it trained all five, and is finished too
+    assert paper_tasks.state(paper_tasks.CAMPAIGN[1].run_dir(tmp_path / "runs")) == "done"
+    # a failed seed's process: the queue goes on and exits 1
+    failing = paper_tasks.CAMPAIGN[2]
+    monkeypatch.setattr(paper_tasks.Batch, "seed_command", lambda self, directory, seed: [sys.executable, "-c", "raise SystemExit(4)"])
+    assert paper_tasks.per_seed([failing], tmp_path / "runs", logs, pinned.usable_cores()[:1], nice=5, poll_seconds=0.05) == 1
+    assert paper_tasks.state(failing.run_dir(tmp_path / "runs")) == "new"

@@ -92,6 +92,17 @@ def test_provenance_is_printed_and_differing_commits_are_noted(tmp_path, capsys)
     assert "transitions 1000-2000: commit bbbbbbbbbbbb" in out
     assert "note: these runs come from 2 different commits" in out
     assert "different commits" in (tmp_path / "report" / "provenance.txt").read_text()
+    # a seed of a batch trained in its own process: listed under the batch with its own commit
+    batch = tmp_path / "humanoid-stac"
+    make_run(batch / "seed0", (1, 2), env="hopper", algo="stac")
+    make_run(batch / "seed1", (1, 2), env="hopper", algo="stac")
+    run_io.write_json(batch / "provenance.json", {"segments": [segment("a" * 40, 0, 2000)]})
+    run_io.write_json(batch / "seed1" / "provenance.json", {"segments": [segment("c" * 40, 0, 2000)]})
+    text = report.provenance_text([batch])
+    assert text.splitlines() == [f"{batch}:", "  transitions 0-2000: commit aaaaaaaaaaaa; jax 0.10.2, mujoco 4.0.1, "
+                                 "mujoco-mjx 3.17.0, brax 0.14.2; Some CPU x2", "  seed1, trained in its own process:",
+                                 "    transitions 0-2000: commit cccccccccccc; jax 0.10.2, mujoco 4.0.1, "
+                                 "mujoco-mjx 3.17.0, brax 0.14.2; Some CPU x2", "note: these runs come from 2 different commits"]
 
 
 def test_paper_report_draws_the_normalised_summary_of_the_papers_tasks(runs, tmp_path):
