@@ -224,8 +224,9 @@ def finish(batch: Batch, out: Path) -> Optional[dict]:
     if (d / "summary.json").exists() or any(seed_state(d, s, batch.task.total_steps) != "done"
                                             for s in range(SEEDS)):
         return None
-    # The batch's config is its seeds' with the seed range in place of one seed, as --seeds 5 writes it.
-    cfg = dataclasses.replace(run_io.load_config(seed_dir(d, 0)), seed=0, seeds=SEEDS, out=str(d), workers="1")
+    # The batch's config is its seeds' with the seed range in place of one seed, as --seeds 5 writes it,
+    # and one process per seed.
+    cfg = dataclasses.replace(run_io.load_config(seed_dir(d, 0)), seed=0, seeds=SEEDS, out=str(d), workers=str(SEEDS))
     run_io.write_json(d / "config.json", cfg.to_dict())
     return workers.write_batch_summary(cfg, d, sweep.runs(cfg), concurrent=False)
 
