@@ -186,13 +186,14 @@ def seed_dir(directory: Path, seed: int) -> Path:
 
 
 def seed_state(directory: Path, seed: int, total_steps: Optional[int] = None) -> str:
-    """One seed's state inside a batch: ``done`` (its summary.json, at ``total_steps`` when given),
-    ``running`` (a live process writes it), ``resumable`` (its own resume state) or ``todo``."""
+    """One seed's state inside a batch: ``done`` (its summary.json, at ``total_steps`` when given, or
+    saying it diverged: a rerun of the same seed would diverge alike), ``running`` (a live process
+    writes it), ``resumable`` (its own resume state) or ``todo``."""
     d = seed_dir(directory, seed)
-    summary = d / "summary.json"
-    if summary.is_file() and (total_steps is None or
-                              json.loads(summary.read_text()).get("env_steps", 0) >= total_steps):
-        return "done"
+    if (d / "summary.json").is_file():
+        summary = json.loads((d / "summary.json").read_text())
+        if total_steps is None or summary.get("env_steps", 0) >= total_steps or "diverged" in summary:
+            return "done"
     try:
         run_io.check_not_locked(d, "")
     except ConfigError:

@@ -239,6 +239,12 @@ def test_per_seed_jobs_train_only_the_seeds_left_and_finish_the_batch(tmp_path, 
     (d / "seed2" / run_io.LOCK_FILE).write_text(f"{os.getppid()}@{socket.gethostname()}\n")
     _write_seed(d, 3, [5.0])
     assert [paper_tasks.seed_state(d, s, 300_000) for s in range(5)] == ["done", "resumable", "running", "todo", "todo"]
+    run_io.write_json(d / "seed3" / "summary.json", {"label": "seed3", "env_steps": 1000, "diverged": "step 1000"})
+    assert paper_tasks.seed_state(d, 3, 300_000) == "done"  # rerunning a diverged seed diverges alike
+    (d / "seed3" / "summary.json").unlink()
+    run_io.write_json(d / "seed3" / "summary.json", {"label": "seed3", "env_steps": 1000})
+    assert paper_tasks.seed_state(d, 3, 300_000) == "todo"  # a shorter budget's
+    (d / "seed3" / "summary.json").unlink()
     assert paper_tasks.state(d) == "running"
     (d / "seed2" / run_io.LOCK_FILE).unlink()
     assert paper_tasks.state(d) == "seeds"  # never restarted whole: that would delete seed 0
