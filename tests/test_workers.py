@@ -79,8 +79,11 @@ def test_killed_worker_stops_all_resume_finishes_and_each_seed_matches_its_singl
     # Worker 1 is held before it trains; worker 0 finishes; then worker 1 dies.
     victim = next(c for c in children if c.cmdline()[-1] == "1")
     victim.send_signal(signal.SIGSTOP)
+    # Worker 0 compiles and trains meanwhile: minutes on a loaded 2-core machine.
+    deadline = time.time() + 600
     while not (out / "seed0" / "summary.json").exists() and time.time() < deadline:
         time.sleep(0.1)
+    assert (out / "seed0" / "summary.json").exists(), "worker 0 did not finish in 600 s"
     victim.send_signal(signal.SIGKILL)
     _, err = parent.communicate(timeout=120)
     err = err.decode().strip().splitlines()
