@@ -7,6 +7,7 @@
     python benchmarks/paper_tasks.py --study bandit  # --beta bandit beside them
     python benchmarks/paper_tasks.py --study beta campaign --workers 2  # one queue, in this order
     python benchmarks/paper_tasks.py --per_seed --only humanoid ant  # each seed its own process
+    python benchmarks/paper_tasks.py --per_seed --jobs 3 --only humanoid  # three seeds over both cores
 
 Each batch is one ``train.py --seeds 5`` process (its seeds vmapped in one
 program) writing ``results/runs/<task>-<algo>-<budget>``, Table 5's preset,
@@ -27,7 +28,8 @@ again to continue.
 
 ``--per_seed`` trains each seed of a batch that is not done as its own
 ``train.py --seed k`` process into ``<batch>/seed<k>`` (the program and random
-keys the seed has inside the batch), one per core, each with its own resume
+keys the seed has inside the batch), one per core (``--jobs 3``: three at once
+over all the cores, which end together), each with its own resume
 state, and writes the batch's ``config.json``, ``summary.json`` and
 ``learning_curves.png`` when its last seed ends. A seed then needs a machine
 for its own training time only, not the batch's. The next seed is picked when
@@ -279,8 +281,9 @@ def status_table(batches, out: Path) -> str:
 
 
 def per_seed(batches: list, out: Path, logs: Path, cores: list, nice: int, poll_seconds: float = 5.0) -> int:
-    """The ``--per_seed`` queue: every seed left of ``batches``, one process per core; each batch is
-    finished as its last seed ends. Returns the exit code: 1 if a seed's process failed.
+    """The ``--per_seed`` queue: every seed left of ``batches``, one process per entry of ``cores``
+    (as :func:`launch_all` takes them); each batch is finished as its last seed ends. Returns the
+    exit code: 1 if a seed's process failed.
 
     The next seed is chosen when a core frees, from the files as they are then, so seeds that
     another command (another queue, or train.py by hand) trains meanwhile are left to it, and
@@ -340,6 +343,11 @@ def main():
                    help="train each seed not yet done as its own train.py --seed process into <batch>/seed<k>, "
                         "one per core, each with its own resume state; a batch's summary is written when its "
                         "last seed ends (for batches longer than a machine keeps their resume state)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="with --per_seed: this many seed processes at once, each over all the --cores (the "
+                        "kernel shares them) instead of one pinned per core; with more jobs than cores the "
+                        "seeds progress together and end together (3 humanoid seeds over 2 cores: each at "
+                        "2/3 of a core)")
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "runs"))
     p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
@@ -354,8 +362,12 @@ def main():
     if args.status:
         print(status_table(batches, out))
         return
+    if args.jobs is not None and not (args.per_seed and args.jobs >= 1):
+        raise SystemExit(f"--jobs needs --per_seed and at least 1, got --jobs {args.jobs}"
+                         f"{'' if args.per_seed else ' without --per_seed'}")
     if args.per_seed:
-        sys.exit(per_seed(batches, out, Path(args.logs), cores, args.nice))
+        slots = cores if args.jobs is None else [",".join(map(str, cores))] * args.jobs
+        sys.exit(per_seed(batches, out, Path(args.logs), slots, args.nice))
     jobs = []
     for batch in batches:
         d = batch.run_dir(out)

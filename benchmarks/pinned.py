@@ -46,13 +46,14 @@ def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0,
 
     ``jobs``: any iterable, read one job at a time as a core frees (a generator may decide the
     next job then). ``cores``: core ids, or core lists as ``taskset -c`` takes them (``"0,1"``)
-    for a job that spreads over several cores. ``on_exit(log path, exit code)`` is called as
-    each job ends.
+    for a job that spreads over several cores; an entry may repeat (``["0,1"] * 3``: three jobs
+    at once, the kernel sharing both cores among them). ``on_exit(log path, exit code)`` is
+    called as each job ends.
 
     Output of each job is appended to its log. Returns ``{log path: exit code}``; a failed job
     is reported on one line and the queue goes on.
     """
-    pending, free, running, codes = iter(jobs), list(cores), {}, {}
+    pending, free, running, codes = iter(jobs), list(range(len(cores))), {}, {}  # slots: indices into cores
     env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
     more = True
     while more or running:
@@ -61,24 +62,25 @@ def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0,
             if job is None:
                 more = False
                 break
-            core = free.pop(0)
+            slot = free.pop(0)
+            core = cores[slot]
             command, log = job
             print(f"core {core}: {' '.join(str(c) for c in command[1:])}", flush=True)
             Path(log).parent.mkdir(parents=True, exist_ok=True)
             with open(log, "a") as out:
                 proc = subprocess.Popen(["taskset", "-c", str(core), "nice", "-n", str(nice), *map(str, command)],
                                         stdout=out, stderr=subprocess.STDOUT, env=env)
-            running[core] = (proc, log)
+            running[slot] = (proc, log)
         if not running:
             break
         time.sleep(poll_seconds)
-        for core, (proc, log) in list(running.items()):
+        for slot, (proc, log) in list(running.items()):
             if proc.poll() is not None:
                 if proc.returncode != 0:
-                    print(f"core {core}: exit {proc.returncode}; see {log}", flush=True)
+                    print(f"core {cores[slot]}: exit {proc.returncode}; see {log}", flush=True)
                 codes[str(log)] = proc.returncode
-                del running[core]
-                free.append(core)
+                del running[slot]
+                free.append(slot)
                 if on_exit is not None:
                     on_exit(Path(log), proc.returncode)
     return codes

@@ -109,6 +109,15 @@ def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
     assert pinned.launch_all([(job, tmp_path / "both.log")], [cores], nice=5, poll_seconds=0.05) == {
         str(tmp_path / "both.log"): 0}
     assert (tmp_path / "both.log").read_text().strip() == str(pinned.usable_cores())
+    # a repeated slot (paper_tasks --per_seed --jobs 3): its jobs run at once, each over the slot's cores
+    script = ("import os, sys, time; open(sys.argv[1], 'w').write(str(time.time())); time.sleep(1.0); "
+              "print(sorted(os.sched_getaffinity(0)), time.time())")
+    jobs = [([sys.executable, "-c", script, tmp_path / f"start{i}"], tmp_path / f"shared{i}.log") for i in range(3)]
+    assert set(pinned.launch_all(jobs, [cores] * 3, nice=5, poll_seconds=0.05).values()) == {0}
+    starts = [float((tmp_path / f"start{i}").read_text()) for i in range(3)]
+    ends = [(tmp_path / f"shared{i}.log").read_text().split("] ") for i in range(3)]
+    assert all(affinity + "]" == str(pinned.usable_cores()) for affinity, _ in ends)
+    assert max(starts) < min(float(end) for _, end in ends)  # all three were running together
 
 
 # A stand-in for train.py --workers: runs a short-lived Python child first (as mujoco's glfw
