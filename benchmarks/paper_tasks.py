@@ -29,7 +29,8 @@ again to continue.
 ``--per_seed`` trains each seed of a batch that is not done as its own
 ``train.py --seed k`` process into ``<batch>/seed<k>`` (the program and random
 keys the seed has inside the batch), one per core (``--jobs 3``: three at once
-over all the cores, which end together), each with its own resume
+on two cores, each pinned to one and moved round them, so that they end
+together), each with its own resume
 state, and writes the batch's ``config.json``, ``summary.json`` and
 ``learning_curves.png`` when its last seed ends. A seed then needs a machine
 for its own training time only, not the batch's. The next seed is picked when
@@ -280,10 +281,11 @@ def status_table(batches, out: Path) -> str:
     return "\n".join(lines)
 
 
-def per_seed(batches: list, out: Path, logs: Path, cores: list, nice: int, poll_seconds: float = 5.0) -> int:
-    """The ``--per_seed`` queue: every seed left of ``batches``, one process per entry of ``cores``
-    (as :func:`launch_all` takes them); each batch is finished as its last seed ends. Returns the
-    exit code: 1 if a seed's process failed.
+def per_seed(batches: list, out: Path, logs: Path, cores: list, nice: int, poll_seconds: float = 5.0,
+             at_once: Optional[int] = None) -> int:
+    """The ``--per_seed`` queue: every seed left of ``batches``, one process per core, or ``at_once``
+    processes over the cores (:func:`launch_all`); each batch is finished as its last seed ends.
+    Returns the exit code: 1 if a seed's process failed.
 
     The next seed is chosen when a core frees, from the files as they are then, so seeds that
     another command (another queue, or train.py by hand) trains meanwhile are left to it, and
@@ -318,7 +320,7 @@ def per_seed(batches: list, out: Path, logs: Path, cores: list, nice: int, poll_
 
     for batch in batches:
         finish_batch(batch)  # its seeds may all have ended before this queue
-    codes = launch_all(seeds(), cores, nice, poll_seconds, on_exit=on_exit)
+    codes = launch_all(seeds(), cores, nice, poll_seconds, on_exit=on_exit, at_once=at_once)
     for batch in batches:
         finish_batch(batch)  # a seed another command trained may have ended last
     print(status_table(batches, out))
@@ -344,10 +346,10 @@ def main():
                         "one per core, each with its own resume state; a batch's summary is written when its "
                         "last seed ends (for batches longer than a machine keeps their resume state)")
     p.add_argument("--jobs", type=int, default=None,
-                   help="with --per_seed: this many seed processes at once, each over all the --cores (the "
-                        "kernel shares them) instead of one pinned per core; with more jobs than cores the "
-                        "seeds progress together and end together (3 humanoid seeds over 2 cores: each at "
-                        "2/3 of a core)")
+                   help="with --per_seed: this many seed processes at once (default: one per core); with "
+                        "more jobs than cores each is pinned to one core (so that it computes as on one core), "
+                        "and they move round the cores every 20 s, so that they end together (3 humanoid "
+                        "seeds on 2 cores: each at 2/3 of a core)")
     p.add_argument("--nice", type=int, default=19)
     p.add_argument("--out", default=str(ROOT / "results" / "runs"))
     p.add_argument("--logs", default=str(ROOT / "logs"), help="each batch's output goes to <logs>/<batch>.log")
@@ -366,8 +368,8 @@ def main():
         raise SystemExit(f"--jobs needs --per_seed and at least 1, got --jobs {args.jobs}"
                          f"{'' if args.per_seed else ' without --per_seed'}")
     if args.per_seed:
-        slots = cores if args.jobs is None else [",".join(map(str, cores))] * args.jobs
-        sys.exit(per_seed(batches, out, Path(args.logs), slots, args.nice))
+        at_once = args.jobs if args.jobs is not None and args.jobs > len(cores) else None
+        sys.exit(per_seed(batches, out, Path(args.logs), cores[:args.jobs or len(cores)], args.nice, at_once=at_once))
     jobs = []
     for batch in batches:
         d = batch.run_dir(out)

@@ -41,21 +41,29 @@ def trainer_import_error(root: Path) -> Optional[str]:
 
 
 def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0,
-               on_exit: Optional[Callable[[Path, int], None]] = None) -> dict:
+               on_exit: Optional[Callable[[Path, int], None]] = None, at_once: Optional[int] = None,
+               rotate_seconds: float = 20.0) -> dict:
     """Runs ``(command, log path)`` jobs, one per entry of ``cores`` at a time, each pinned to it.
 
     ``jobs``: any iterable, read one job at a time as a core frees (a generator may decide the
     next job then). ``cores``: core ids, or core lists as ``taskset -c`` takes them (``"0,1"``)
-    for a job that spreads over several cores; an entry may repeat (``["0,1"] * 3``: three jobs
-    at once, the kernel sharing both cores among them). ``on_exit(log path, exit code)`` is
-    called as each job ends.
+    for a job that spreads over several cores. ``on_exit(log path, exit code)`` is called as
+    each job ends.
+
+    ``at_once``: this many jobs at once over the single cores ``cores``, more jobs than cores
+    (3 seeds on 2 cores end together). Each job starts pinned to one core, because XLA sizes its
+    thread pool by the cores a process starts on and a seed's numbers depend on that pool: a
+    humanoid seed started on one core repeated an earlier one-core run bit for bit, started on
+    two it did not (at the same rate). Every ``rotate_seconds`` the jobs move round the cores,
+    so that each shares a core equally often.
 
     Output of each job is appended to its log. Returns ``{log path: exit code}``; a failed job
     is reported on one line and the queue goes on.
     """
-    pending, free, running, codes = iter(jobs), list(range(len(cores))), {}, {}  # slots: indices into cores
+    slots = list(cores) if at_once is None else [cores[i % len(cores)] for i in range(at_once)]
+    pending, free, running, codes = iter(jobs), list(range(len(slots))), {}, {}  # slot index -> job
     env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
-    more = True
+    more, turn, rotated = True, 0, time.monotonic()
     while more or running:
         while more and free:
             job = next(pending, None)
@@ -63,13 +71,12 @@ def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0,
                 more = False
                 break
             slot = free.pop(0)
-            core = cores[slot]
             command, log = job
-            print(f"core {core}: {' '.join(str(c) for c in command[1:])}", flush=True)
+            print(f"core {slots[slot]}: {' '.join(str(c) for c in command[1:])}", flush=True)
             Path(log).parent.mkdir(parents=True, exist_ok=True)
             with open(log, "a") as out:
-                proc = subprocess.Popen(["taskset", "-c", str(core), "nice", "-n", str(nice), *map(str, command)],
-                                        stdout=out, stderr=subprocess.STDOUT, env=env)
+                proc = subprocess.Popen(["taskset", "-c", str(slots[slot]), "nice", "-n", str(nice),
+                                         *map(str, command)], stdout=out, stderr=subprocess.STDOUT, env=env)
             running[slot] = (proc, log)
         if not running:
             break
@@ -77,13 +84,23 @@ def launch_all(jobs: list, cores: list, nice: int, poll_seconds: float = 5.0,
         for slot, (proc, log) in list(running.items()):
             if proc.poll() is not None:
                 if proc.returncode != 0:
-                    print(f"core {cores[slot]}: exit {proc.returncode}; see {log}", flush=True)
+                    print(f"core {slots[slot]}: exit {proc.returncode}; see {log}", flush=True)
                 codes[str(log)] = proc.returncode
                 del running[slot]
                 free.append(slot)
                 if on_exit is not None:
                     on_exit(Path(log), proc.returncode)
+        if at_once is not None and time.monotonic() - rotated >= rotate_seconds:
+            turn, rotated = turn + 1, time.monotonic()
+            _rotate([proc.pid for _, (proc, _) in sorted(running.items())], cores, turn)
     return codes
+
+
+def _rotate(pids: list, cores: list, turn: int) -> None:
+    """Pins the k-th of ``pids`` to ``cores[((k + turn) % len(pids)) % len(cores)]``: with no more
+    processes than cores each has its own; with more, each in turn has a core to itself."""
+    for k, pid in enumerate(pids):
+        _place(pid, cores[((k + turn) % len(pids)) % len(cores)], idle=False)
 
 
 WORKER_MODULE = "stac_brax.workers"  # what train.py --workers runs in each worker process

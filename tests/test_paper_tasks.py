@@ -2,6 +2,7 @@
 progress are read right from its files, and the pinned launcher runs every job and reports failures."""
 
 import importlib.util
+import json
 import os
 import socket
 import sys
@@ -109,15 +110,21 @@ def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
     assert pinned.launch_all([(job, tmp_path / "both.log")], [cores], nice=5, poll_seconds=0.05) == {
         str(tmp_path / "both.log"): 0}
     assert (tmp_path / "both.log").read_text().strip() == str(pinned.usable_cores())
-    # a repeated slot (paper_tasks --per_seed --jobs 3): its jobs run at once, each over the slot's cores
-    script = ("import os, sys, time; open(sys.argv[1], 'w').write(str(time.time())); time.sleep(1.0); "
-              "print(sorted(os.sched_getaffinity(0)), time.time())")
-    jobs = [([sys.executable, "-c", script, tmp_path / f"start{i}"], tmp_path / f"shared{i}.log") for i in range(3)]
-    assert set(pinned.launch_all(jobs, [cores] * 3, nice=5, poll_seconds=0.05).values()) == {0}
-    starts = [float((tmp_path / f"start{i}").read_text()) for i in range(3)]
-    ends = [(tmp_path / f"shared{i}.log").read_text().split("] ") for i in range(3)]
-    assert all(affinity + "]" == str(pinned.usable_cores()) for affinity, _ in ends)
-    assert max(starts) < min(float(end) for _, end in ends)  # all three were running together
+    # more jobs at once than cores (paper_tasks --per_seed --jobs 3): all run together, each pinned
+    # to one core at a time, and moved round the cores
+    cores = pinned.usable_cores()[:2]
+    script = ("import os, sys, time; end = time.time() + 1.5; f = open(sys.argv[1], 'w')\n"
+              "while time.time() < end: f.write(f'{time.time()} {sorted(os.sched_getaffinity(0))}' + chr(10)); "
+              "f.flush(); time.sleep(0.02)")
+    jobs = [([sys.executable, "-c", script, tmp_path / f"shared{i}"], tmp_path / f"shared{i}.log") for i in range(3)]
+    assert set(pinned.launch_all(jobs, cores, nice=5, poll_seconds=0.05, at_once=3,
+                                 rotate_seconds=0.2).values()) == {0}
+    samples = [[line.split(" ", 1) for line in (tmp_path / f"shared{i}").read_text().splitlines()] for i in range(3)]
+    assert max(float(s[0][0]) for s in samples) < min(float(s[-1][0]) for s in samples)  # together
+    for job in samples:
+        seen = {affinity for _, affinity in job}
+        assert all(len(json.loads(a)) == 1 for a in seen), seen  # one core at a time
+        assert len(seen) == len(cores), seen  # and every core in turn
 
 
 # A stand-in for train.py --workers: runs a short-lived Python child first (as mujoco's glfw
@@ -144,8 +151,6 @@ sys.exit(max(c.wait() for c in children))
 
 
 def _records(path):
-    import json
-
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
@@ -235,8 +240,6 @@ def _finished_seed(batch_dir, seed, total_steps=300_000):
 
 
 def test_per_seed_jobs_train_only_the_seeds_left_and_finish_the_batch(tmp_path, monkeypatch):
-    import json
-
     batch = paper_tasks.CAMPAIGN[0]  # hopper STAC
     d = batch.run_dir(tmp_path / "runs")
     logs = tmp_path / "logs"
