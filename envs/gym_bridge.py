@@ -40,9 +40,12 @@ clipped action itself).
 The JAX state and the host envs must advance together: a bridge state cannot be
 rewound (stepping an old state, or a state restored from a checkpoint, raises a
 ``RuntimeError`` in the callback, which JAX re-raises as a ``JaxRuntimeError``
-carrying its message; a resumed run therefore continues on the fresh envs its
-init reset, stac_brax.runner) and one bridge runs one stream of episodes
-per batch size. Every ``batch_reset`` builds a fresh pool of env objects for
+carrying its message) and one bridge runs one stream of episodes per batch
+size. A resume checkpoint therefore carries the host envs too where they are
+MuJoCo envs (:meth:`GymBridge.host_state`, :meth:`GymBridge.restore_host_state`),
+and a resumed run continues their episodes exactly; other envs (Box2D) cannot
+be saved, and a resumed run continues on the fresh envs its init reset
+(stac_brax.runner). Every ``batch_reset`` builds a fresh pool of env objects for
 its batch shape (Box2D's BipedalWalker carries state across its own resets, so
 reused objects would make a run depend on what ran before), so training
 (num_envs) and evaluation (eval_episodes) batch sizes both work;
@@ -63,12 +66,15 @@ from __future__ import annotations
 
 import difflib
 import math
+import pickle
 import threading
 import warnings
+from typing import Optional
 
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from brax.envs.base import State
 from gymnasium import spaces
@@ -152,6 +158,23 @@ def _bits(x: jax.Array) -> jax.Array:
 def _one_line(err: BaseException) -> str:
     text = str(err).strip().splitlines()
     return text[0] if text else type(err).__name__
+
+
+def _time_limits(env):
+    """The TimeLimit wrappers around ``env`` (gym.make adds one)."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.TimeLimit):
+            yield env
+        env = env.env
+
+
+def _elapsed_steps(env) -> list:
+    return [w._elapsed_steps for w in _time_limits(env)]
+
+
+def _set_elapsed_steps(env, counts: list) -> None:
+    for w, count in zip(_time_limits(env), counts):
+        w._elapsed_steps = count
 
 
 class _Pool:
@@ -288,6 +311,55 @@ class GymBridge:
             last_length=jnp.where(is_done, steps, info["last_length"]).astype(jnp.int32),
         )
         return State(pipeline_state=None, obs=obs, reward=reward, done=done, metrics={}, info=new_info)
+
+    # -- checkpoints of the host envs --------------------------------------------
+
+    def host_state(self, obs) -> Optional[bytes]:
+        """The training pool's envs mid-episode, as bytes for a resume checkpoint, or None.
+
+        ``obs`` (B, obs_dim) or (N, B, obs_dim): the loop state's ``env_state.obs``
+        saved beside it. Only MuJoCo envs (Gymnasium's ``MujocoEnv``) can be put
+        back: their whole ``MjData`` is pickled, derived quantities included
+        (Gymnasium reads ``xipos``, ``cfrc_ext``... that the last ``mj_step`` left,
+        which the integration state alone does not give back). None where any env
+        is not MuJoCo (Box2D), or where the pool is not at ``obs`` (a vmapped
+        ``lax.cond`` stepped it in a discarded branch): such a run resumes with
+        new episodes.
+        """
+        obs = np.asarray(obs, np.float32)
+        lead = obs.shape[:-1]
+        with self._lock:
+            pool = self._pools.get(lead)
+            if pool is None or pool.obs != obs.tobytes():
+                return None
+            if not all(isinstance(getattr(env.unwrapped, "data", None), mujoco.MjData) for env in pool.envs):
+                return None
+            envs = [(env.unwrapped.data, _elapsed_steps(env), env.unwrapped.np_random.bit_generator.state)
+                    for env in pool.envs]
+            return pickle.dumps({"gym_id": self.gym_id, "lead": lead, "steps": list(pool.steps),
+                                 "seeds": list(pool.seeds), "episodes": list(pool.episodes), "obs": pool.obs,
+                                 "envs": envs})
+
+    def restore_host_state(self, blob: bytes) -> None:
+        """Puts the training pool back as :meth:`host_state` saved it.
+
+        Call after the batch reset that built the pool (the loop's init), with the
+        loop state restored from the same checkpoint. Raises ValueError (one line)
+        if the bytes are of another env or batch shape.
+        """
+        saved = pickle.loads(blob)
+        lead = tuple(saved["lead"])
+        with self._lock:
+            pool = self._pools.get(lead)
+            if saved["gym_id"] != self.gym_id or pool is None:
+                raise ValueError(f"the checkpoint's host envs are {saved['gym_id']} x {lead}, not a pool of "
+                                 f"this run's {self.gym_id}")
+            for env, (data, elapsed, rng_state) in zip(pool.envs, saved["envs"]):
+                mujoco.mj_copyData(env.unwrapped.data, env.unwrapped.model, data)
+                _set_elapsed_steps(env, elapsed)
+                env.unwrapped.np_random.bit_generator.state = rng_state
+            pool.steps, pool.seeds, pool.episodes = list(saved["steps"]), list(saved["seeds"]), list(saved["episodes"])
+            pool.obs = saved["obs"]
 
     # -- the host side (called by XLA) ---------------------------------------------
 

@@ -325,7 +325,7 @@ def _named_leaves(tree) -> tuple:
     return [jax.tree_util.keystr(path) for path, _ in flat], [leaf for _, leaf in flat]
 
 
-def save_run_state(path: Path, loop_state, progress: dict) -> None:
+def save_run_state(path: Path, loop_state, progress: dict, host_envs: Optional[bytes] = None) -> None:
     """Writes ``loop_state`` (any pytree, typed PRNG keys included) and ``progress`` atomically.
 
     The file is an uncompressed NumPy ``.npz`` (a zip of one ``.npy`` per leaf, plus
@@ -337,7 +337,8 @@ def save_run_state(path: Path, loop_state, progress: dict) -> None:
     comes back from the template given to :func:`load_run_state` (env states
     hold dataclasses that flax's state-dict serialization does not know). The
     msgpack file an earlier version left beside ``path`` is removed once this one
-    is written.
+    is written. ``host_envs``: the bytes of envs stepped on the host
+    (``GymBridge.host_state``), stored as one more member.
     """
     names, leaves = _named_leaves(loop_state)
     header = json.dumps({"names": names, "progress": progress}, default=_json_scalar)
@@ -345,6 +346,8 @@ def save_run_state(path: Path, loop_state, progress: dict) -> None:
     def write(f):
         with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
             z.writestr(STATE_MEMBER, header)
+            if host_envs is not None:
+                z.writestr(HOST_ENVS_MEMBER, host_envs)
             for i, leaf in enumerate(leaves):
                 with z.open(f"leaf{i}.npy", "w", force_zip64=True) as member:
                     # np.asarray of a CPU array is a view, not a copy.
@@ -357,6 +360,7 @@ def save_run_state(path: Path, loop_state, progress: dict) -> None:
 
 
 STATE_MEMBER = "state.json"
+HOST_ENVS_MEMBER = "host_envs.pickle"
 
 
 def _json_scalar(x):
@@ -399,14 +403,16 @@ def read_run_state(path: Path) -> dict:
     :func:`restore_run_state` holds one leaf at a time on the host. Where
     ``path`` is missing, reads the msgpack file an earlier version wrote in its
     place (all at once); files of earlier versions, whose leaves are numbered
-    instead of named, are read too. Raises ConfigError if the file is truncated
-    or corrupt.
+    instead of named, are read too. ``payload["host_envs"]``: the bytes
+    :func:`save_run_state` was given as ``host_envs``, or None. Raises
+    ConfigError if the file is truncated or corrupt.
     """
     path = existing_resume_path(path) or Path(path)
     try:
         if _is_npz(path):
             with zipfile.ZipFile(path) as z:
                 header = json.loads(z.read(STATE_MEMBER))
+                host_envs = z.read(HOST_ENVS_MEMBER) if HOST_ENVS_MEMBER in z.namelist() else None
             names, progress = list(header["names"]), dict(header["progress"])
             leaves = _NpzLeaves(path, len(names))
         else:
@@ -415,9 +421,10 @@ def read_run_state(path: Path) -> dict:
             names = list(payload["names"]) if "names" in payload else None
             leaves = [stored[n] for n in names] if names is not None else [stored[str(i)] for i in range(len(stored))]
             progress = dict(payload["progress"])
+            host_envs = None
     except Exception as err:  # zip, msgpack, KeyError, ValueError: all mean "not a usable checkpoint"
         raise _corrupt(path, err) from None
-    return {"leaves": leaves, "names": names, "progress": progress, "path": str(path)}
+    return {"leaves": leaves, "names": names, "progress": progress, "path": str(path), "host_envs": host_envs}
 
 
 def _corrupt(path: Path, err: BaseException) -> ConfigError:

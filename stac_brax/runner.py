@@ -371,6 +371,7 @@ class _Run:
     counters: dict  # transitions, next eval and checkpoint, seconds, diverged runs: saved with the state
     rows: list  # metrics rows per run
     loggers: dict  # run directory -> its loggers
+    host_env: object = None  # the training env where it steps on the host (checkpoints carry its envs)
 
     @property
     def batched(self) -> bool:
@@ -414,7 +415,11 @@ def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: 
         k_init, k_eval = jax.vmap(jax.random.split, out_axes=1)(sweep.run_keys(specs))
     else:  # one run (alone, or a worker's one run of a batch: its config is that run's own)
         k_init, k_eval = jax.random.split(jax.random.key(cfg.seed))
-    host_resume = saved is not None and envs.is_host_env(envs.canonical_name(cfg.env))
+    host_env = setup.env if envs.is_host_env(envs.canonical_name(cfg.env)) else None
+    # A host env resumes exactly where the checkpoint saved its envs (MuJoCo), and with
+    # new episodes otherwise (Box2D, or a checkpoint of an earlier version).
+    exact_host = saved is not None and host_env is not None and saved.get("host_envs") is not None
+    host_resume = saved is not None and host_env is not None and not exact_host
     if host_resume:  # new episodes at the resume point, seeded apart from the run's first ones
         fold = functools.partial(jax.random.fold_in, data=saved["progress"]["env_steps"])
         k_init = jax.vmap(fold)(k_init) if len(specs) > 1 else fold(k_init)
@@ -432,6 +437,11 @@ def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: 
         fresh_envs = jax.tree_util.tree_map(lambda x: x.copy(), loop_state.env_state) if host_resume else None
         loop_state, counters = run_io.restore_run_state(saved, loop_state, release_template=True)
         counters.setdefault("diverged", {})
+        if exact_host:
+            try:
+                host_env.restore_host_state(saved["host_envs"])
+            except ValueError as err:
+                raise ConfigError(f"--resume {run_dir}: {err}") from None
         if host_resume:
             loop_state = _restart_host_episodes(loop_state, fresh_envs, cfg.num_envs, batched=len(specs) > 1)
         # Rows written after the checkpoint are recomputed identically.
@@ -445,7 +455,7 @@ def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: 
     first_step = counters["env_steps"] + 1 if saved is not None else 0  # events past the checkpoint are redone
     run_loggers = {d: loggers.for_run(cfg, d, r, first_step) if writes else [] for d, r in zip(run_dirs, rows)}
     run = _Run(cfg, specs, share, compiled, run_dir, run_dirs, write, writes, k_eval, checkpoint_every, counters,
-               rows, run_loggers)
+               rows, run_loggers, host_env)
     return run, loop_state
 
 
@@ -544,7 +554,8 @@ def _checkpoint(run: _Run, loop_state, env_steps: int) -> None:
     run.counters["next_checkpoint"] = (env_steps // run.checkpoint_every + 1) * run.checkpoint_every
     host_state = distributed.host_view(loop_state)  # every process joins the gather
     if run.writes:
-        run_io.save_run_state(resume_file(run.run_dir, run.share), host_state, run.counters)
+        host_envs = run.host_env.host_state(host_state.env_state.obs) if hasattr(run.host_env, "host_state") else None
+        run_io.save_run_state(resume_file(run.run_dir, run.share), host_state, run.counters, host_envs=host_envs)
         if run.share is None:
             provenance.end_segment(run.run_dir, env_steps)
 

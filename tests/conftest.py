@@ -92,8 +92,8 @@ def snapshot_checkpoint(env_steps: int, snapshot: Path):
     original = run_io.save_run_state
     saves = []
 
-    def save_and_snapshot(path, loop_state, progress):
-        original(path, loop_state, progress)
+    def save_and_snapshot(path, loop_state, progress, **kwargs):
+        original(path, loop_state, progress, **kwargs)
         saves.append(progress["env_steps"])
         if progress["env_steps"] == env_steps:
             shutil.copytree(Path(path).parent, snapshot)

@@ -229,3 +229,50 @@ def test_bipedal_walker_trains_end_to_end(tmp_path):
     after = np.asarray(resumed.loop_state.buffer.data.obs[1000:1002])
     assert not np.array_equal(after, np.asarray(first.loop_state.buffer.data.obs[1000:1002]))
     assert int(resumed.loop_state.buffer.size) == 1500
+
+
+def test_mujoco_envs_resume_exactly_mid_episode(tmp_path):
+    # A MuJoCo env's checkpoint carries its envs (their whole MjData, step counts and
+    # seeds), so a resumed run is the uninterrupted run: every row and the buffer.
+    cfg = Config(env="gym:Hopper-v4", hidden=(32, 32), total_steps=1500, start_steps=500, num_envs=2,
+                 eval_every=500, eval_episodes=2, episode_length=200, batch_size=64, chunk_steps=250,
+                 buffer_size=2000, checkpoint_every=500)
+    setup = runner.prepare(cfg)
+    cfg = setup.cfg
+    compiled = runner.compile_run(setup)
+    snapshot = tmp_path / "at1000"
+    with snapshot_checkpoint(1000, snapshot):
+        full = runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
+    stored = run_io.read_run_state(snapshot / run_io.RESUME_FILE)
+    assert stored["progress"]["env_steps"] == 1000 and stored["host_envs"] is not None
+    steps = np.asarray(run_io.restore_run_state(stored, full.loop_state)[0].env_state.info["steps"])
+    assert steps.max() > 0  # the checkpoint cut episodes mid-way: what the resume must continue
+    resumed = runner.train(cfg, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
+    assert [r["env_steps"] for r in resumed.rows] == [500, 1000, 1500]
+    assert without_timings(resumed.rows) == without_timings(full.rows)
+    for name in ("obs", "reward", "terminated", "truncated"):
+        np.testing.assert_array_equal(np.asarray(getattr(resumed.loop_state.buffer.data, name)),
+                                      np.asarray(getattr(full.loop_state.buffer.data, name)))
+
+
+def test_host_state_only_for_mujoco_pools_at_the_given_obs():
+    bridge = gym_bridge.make("Hopper-v4", episode_length=50)
+    state = bridge.batch_reset(jax.random.split(jax.random.key(0), 2))
+    state = bridge.batch_step(state, jnp.full((2, 3), 0.3))
+    blob = bridge.host_state(state.obs)
+    assert blob is not None
+    assert bridge.host_state(state.obs + 1.0) is None  # not the pool's current obs
+    assert bridge.host_state(state.obs[:1]) is None  # no pool of that batch shape
+    after = bridge.batch_step(state, jnp.full((2, 3), -0.2))
+    # Another bridge's fresh pool, put back where the first one was: the same next step.
+    other = gym_bridge.make("Hopper-v4", episode_length=50)
+    other.batch_reset(jax.random.split(jax.random.key(5), 2))
+    other.restore_host_state(blob)
+    again = other.batch_step(state, jnp.full((2, 3), -0.2))
+    np.testing.assert_array_equal(np.asarray(again.obs), np.asarray(after.obs))
+    np.testing.assert_array_equal(np.asarray(again.reward), np.asarray(after.reward))
+    with pytest.raises(ValueError, match="host envs"):
+        gym_bridge.make("Walker2d-v4").restore_host_state(blob)
+    probe = gym_bridge.make(PROBE_ID, episode_length=10)
+    probe_state = probe.batch_reset(jax.random.split(jax.random.key(0), 2))
+    assert probe.host_state(probe_state.obs) is None  # not a MuJoCo env: resumes with new episodes
