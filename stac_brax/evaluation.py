@@ -106,7 +106,8 @@ def make_rollout(env, agent: Agent, episodes: int, horizon: int, deterministic: 
 
     ``deterministic``: mean action with dropout off, else sampled actions with
     the policy's dropout on. ``record_physics`` also keeps the MJX pipeline
-    state's qpos/qvel of every step (the env must be MJX-backed).
+    state's qpos/qvel of every step; an env stepped on the host (the Gymnasium
+    bridge) has no pipeline state, and its qpos/qvel stay None.
     """
 
     # Imported here, not at module level: ``python -m stac_brax.evaluate`` must
@@ -122,7 +123,8 @@ def make_rollout(env, agent: Agent, episodes: int, horizon: int, deterministic: 
             action = agent.act(train, state.obs, k_act, deterministic=deterministic, hparams=hparams)
             mu, sigma = agent.critic_value(train, state.obs, action)
             log_prob = agent.log_prob(train, state.obs, action)
-            physics = (state.pipeline_state.qpos, state.pipeline_state.qvel) if record_physics else (None, None)
+            physics = ((state.pipeline_state.qpos, state.pipeline_state.qvel)
+                       if record_physics and state.pipeline_state is not None else (None, None))
             next_state = envs.batch_step(env)(state, action)
             out = Trajectory(next_state.reward, log_prob, mu, sigma, alive, *physics)
             # After its first done an env auto-resets; masking drops that tail.

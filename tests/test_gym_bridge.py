@@ -12,8 +12,9 @@ import pytest
 from gymnasium import spaces
 
 from stac_brax.envs import gym_bridge
-from stac_brax import run_io, runner
+from stac_brax import evaluate, run_io, runner
 from stac_brax.config import Config
+from stac_brax.evaluation import make_evaluate
 from tests.conftest import snapshot_checkpoint, without_timings
 
 PROBE_ID = "GymBridgeProbe-v0"
@@ -253,6 +254,16 @@ def test_mujoco_envs_resume_exactly_mid_episode(tmp_path):
     for name in ("obs", "reward", "terminated", "truncated"):
         np.testing.assert_array_equal(np.asarray(getattr(resumed.loop_state.buffer.data, name)),
                                       np.asarray(getattr(full.loop_state.buffer.data, name)))
+
+    # The finished run is one `python -m stac_brax.evaluate` reads: the bridge has no MJX
+    # physics states to record, and the evaluation is training's own.
+    loaded = evaluate.load_run(tmp_path / "full", 2, deterministic=True)
+    ev = evaluate.evaluate_run(loaded, seed=cfg.seed)
+    assert ev.traj.qpos is None
+    train_eval = jax.jit(make_evaluate(loaded.cfg, loaded.env, loaded.agent))
+    expected = jax.device_get(train_eval(loaded.train, jax.random.key(cfg.seed), loaded.agent.hparams))
+    for name, value in expected.items():
+        assert ev.metrics[name] == pytest.approx(float(value), rel=1e-6, abs=1e-6), name
 
 
 def test_host_state_only_for_mujoco_pools_at_the_given_obs():
