@@ -232,7 +232,7 @@ def test_bipedal_walker_trains_end_to_end(tmp_path):
     assert int(resumed.loop_state.buffer.size) == 1500
 
 
-def test_mujoco_envs_resume_exactly_mid_episode(tmp_path):
+def test_mujoco_envs_resume_exactly_mid_episode(tmp_path, capsys):
     # A MuJoCo env's checkpoint carries its envs (their whole MjData, step counts and
     # seeds), so a resumed run is the uninterrupted run: every row and the buffer.
     cfg = Config(env="gym:Hopper-v4", hidden=(32, 32), total_steps=1500, start_steps=500, num_envs=2,
@@ -264,6 +264,10 @@ def test_mujoco_envs_resume_exactly_mid_episode(tmp_path):
     expected = jax.device_get(train_eval(loaded.train, jax.random.key(cfg.seed), loaded.agent.hparams))
     for name, value in expected.items():
         assert ev.metrics[name] == pytest.approx(float(value), rel=1e-6, abs=1e-6), name
+    # No physics states to replay: --video is refused in one line, before anything compiles.
+    assert evaluate.main([str(tmp_path / "full"), "--video", str(tmp_path / "clip.mp4")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "stepped on the host" in err
 
 
 def test_host_state_only_for_mujoco_pools_at_the_given_obs():
