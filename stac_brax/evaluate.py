@@ -448,7 +448,7 @@ def _run(args) -> int:
         raise EvaluateError(f"{run_dir} is not writable (eval.json goes there)")
     run = load_run(run_dir, args.episodes, args.deterministic)
     seed = run.cfg.seed if args.seed is None else args.seed
-    from stac_brax import envs  # after the MUJOCO_GL checks above, as load_run's own import
+    from stac_brax import envs  # imports mujoco: only after the MUJOCO_GL checks above
 
     if args.video is not None and envs.is_host_env(run.cfg.env):
         raise EvaluateError(f"--video replays MJX physics states; {run.cfg.env} is stepped on the host "
