@@ -32,12 +32,13 @@ REPO = Path(__file__).resolve().parent.parent
 # Sharded and unsharded batches are not bit-identical: each device runs a vmapped
 # batch of 1 run where the unsharded program runs 2, and XLA's CPU kernels round
 # differently with the batch size (as single vs batched runs do, README). Keys,
-# counters and buffer indices stay identical; floats start apart by rounding
-# (measured on 2 CPU host devices, jax 0.10.2: <= 3.1e-5 absolute over the
-# 400-step warm-up, in the MJX env states), and once the policy acts, training
-# amplifies it chaotically (an episode ending a step earlier changes what is
-# stored): first row (600 steps, ~100 updates) update metrics within 7.1e-4
-# relative, later rows' eval returns up to ~50% apart for one of the two seeds.
+# counters and buffer indices stay identical; floats may start apart by rounding
+# (on MJX's inverted pendulum, 2 CPU host devices, jax 0.10.2: <= 3.1e-5 absolute
+# over the 400-step warm-up, in the env states; on Brax's trivial ``fast`` env,
+# which these tests train: 0), and once the policy acts, training can amplify it chaotically
+# (an episode ending a step earlier changes what is stored): first row (600 steps,
+# ~100 updates) update metrics within 7.1e-4 relative on the pendulum, 1.5e-6 on
+# ``fast``. The bounds below hold for either.
 WARMUP_ATOL = 1e-3
 FIRST_ROW_RTOL = 1e-2
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "td_target", "mu", "entropy")
@@ -115,7 +116,7 @@ SCRIPT = textwrap.dedent("""
     from tests.conftest import TINY
 
     assert len(jax.devices()) == 2, jax.devices()
-    cfg = dataclasses.replace(TINY, seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
+    cfg = dataclasses.replace(TINY, env="fast", seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
     setup = runner.prepare(cfg)
     sharded = runner.compile_run(setup)
     # The sharded batch, its resume file copied at 1000 steps, then resumed from the copy.
@@ -184,8 +185,11 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-# The batch SCRIPT trains, as train.py flags (the fields that differ from Config's defaults).
-BATCH = dataclasses.replace(TINY, seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
+# The batch SCRIPT trains, as train.py flags (the fields that differ from Config's defaults). On
+# Brax's trivial ``fast`` env: what is tested here is the layout over devices and processes, not
+# the physics, and without physics its programs compile in a fraction of the time of MJX's
+# inverted pendulum (docs/performance.md, "Test-suite compile time").
+BATCH = dataclasses.replace(TINY, env="fast", seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
 
 
 def _cli_flags(cfg: Config) -> list:
