@@ -113,10 +113,9 @@ SCRIPT = textwrap.dedent("""
     import numpy as np
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     from stac_brax import distributed, runner, sweep
-    from tests.conftest import TINY
+    from tests.test_distributed import BATCH as cfg
 
     assert len(jax.devices()) == 2, jax.devices()
-    cfg = dataclasses.replace(TINY, env="fast", seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
     setup = runner.prepare(cfg)
     sharded = runner.compile_run(setup)
     # The sharded batch, its resume file copied at 1000 steps, then resumed from the copy.
@@ -185,8 +184,8 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-# The batch SCRIPT trains, as train.py flags (the fields that differ from Config's defaults). On
-# Brax's trivial ``fast`` env: what is tested here is the layout over devices and processes, not
+# The batch SCRIPT trains, and the two processes as train.py flags (the fields that differ from
+# Config's defaults). On Brax's trivial ``fast`` env: what is tested here is the layout over devices and processes, not
 # the physics, and without physics its programs compile in a fraction of the time of MJX's
 # inverted pendulum (docs/performance.md, "Test-suite compile time").
 BATCH = dataclasses.replace(TINY, env="fast", seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
