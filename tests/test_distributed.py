@@ -35,10 +35,10 @@ REPO = Path(__file__).resolve().parent.parent
 # counters and buffer indices stay identical; floats may start apart by rounding
 # (on MJX's inverted pendulum, 2 CPU host devices, jax 0.10.2: <= 3.1e-5 absolute
 # over the 400-step warm-up, in the env states; on Brax's trivial ``fast`` env,
-# which these tests train: 0), and once the policy acts, training can amplify it chaotically
-# (an episode ending a step earlier changes what is stored): first row (600 steps,
-# ~100 updates) update metrics within 7.1e-4 relative on the pendulum, 1.5e-6 on
-# ``fast``. The bounds below hold for either.
+# which these tests train: 0), and once the policy acts, training can amplify it
+# chaotically (an episode ending a step earlier changes what is stored): first row
+# (600 steps, ~100 updates) update metrics within 7.1e-4 relative on the pendulum,
+# 1.5e-6 on ``fast``. The bounds below hold for either.
 WARMUP_ATOL = 1e-3
 FIRST_ROW_RTOL = 1e-2
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "td_target", "mu", "entropy")
@@ -184,10 +184,11 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-# The batch SCRIPT trains, and the two processes as train.py flags (the fields that differ from
-# Config's defaults). On Brax's trivial ``fast`` env: what is tested here is the layout over devices and processes, not
-# the physics, and without physics its programs compile in a fraction of the time of MJX's
-# inverted pendulum (docs/performance.md, "Test-suite compile time").
+# The batch SCRIPT trains, and the two processes as train.py flags (the fields that differ
+# from Config's defaults). On Brax's trivial ``fast`` env: what is tested here is the layout
+# over devices and processes, not the physics, and without physics its programs compile in
+# a fraction of the time of MJX's inverted pendulum (docs/performance.md, "Test-suite
+# compile time").
 BATCH = dataclasses.replace(TINY, env="fast", seeds=2, hidden=(16, 16), total_steps=1500, eval_every=500)
 
 
