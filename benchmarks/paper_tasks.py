@@ -83,7 +83,9 @@ from typing import Optional
 import numpy as np
 
 from benchmarks.pinned import launch_all, launch_overlapped, trainer_import_error, usable_cores
-from stac_brax import run_io
+# report, sweep and workers are imported here, not where used: the queue runs for days while the
+# code may change under it, and a module imported late can fail to match those imported early.
+from stac_brax import report, run_io, sweep, workers  # noqa: F401
 from stac_brax.config import ConfigError
 from stac_brax.workers import final_returns
 
@@ -245,8 +247,6 @@ def per_seed_jobs(batch: Batch, out: Path, logs: Path) -> list:
 def finish(batch: Batch, out: Path) -> Optional[dict]:
     """Writes the batch's config.json, summary.json and learning_curves.png once every seed is done
     (each trained in its own process); returns the summary, or None while a seed is not done."""
-    from stac_brax import sweep, workers
-
     d = batch.run_dir(out)
     if (d / "summary.json").exists() or any(seed_state(d, s, batch.task.total_steps) != "done"
                                             for s in range(SEEDS)):
