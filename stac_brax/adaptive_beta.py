@@ -114,10 +114,10 @@ Here, for STAC:
    (where E[b+] = down E[b-] for Gaussian b): "near-neutral but not
    optimistic" (paper, section 6.1), not a different target.
 
-How the loop uses it (the loop, config and runner wire it; this module
-changes none of them): make the buffer with
+How a run uses it (:mod:`stac_brax.algos.beta_auto` declares it as STAC's
+hyperparameter rule, which the loop runs; this module changes none of them): make the buffer with
 ``replay_buffer.init(..., episode_fields=True)`` and store per row
-``log_prob`` (``Agent.sample``'s log pi(a|s); ``uniform_log_prob`` for the
+``log_prob`` (``Agent.sample``'s log pi(a|s); ``loop.random_action_log_prob`` for the
 warm-up's uniform actions) and ``truncated`` (``info["truncated"]``); keep a
 :class:`BetaControlState` next to the train state; after a vector step call :func:`adapt` and put
 the returned beta into ``hparams.beta``. Its ``lax.cond`` tests only
@@ -186,11 +186,6 @@ def for_run(run_cfg) -> AdaptiveBetaConfig:
     window = {"window": run_cfg.beta_auto_window} if run_cfg.beta_auto_window else {}
     return make_config(run_cfg.num_envs, run_cfg.episode_length, run_cfg.start_steps, eta=run_cfg.beta_auto_rate,
                        down=run_cfg.beta_auto_down, beta_max=run_cfg.beta_auto_max, **window)
-
-
-def uniform_log_prob(action_size: int) -> float:
-    """log density of a uniform action on [-1, 1]^action_size (the warm-up's): -action_size log 2."""
-    return -action_size * math.log(2.0)
 
 
 # -- the controller's state ------------------------------------------------------

@@ -35,6 +35,37 @@ class TrainState:
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mu", "sigma", "td_target", "entropy", "alpha")
 
 
+class RuleStep(NamedTuple):
+    """What the loop hands a :class:`HparamRule` after each vector step."""
+
+    agent: "Agent"  # the agent whose hyperparameter the rule moves (its critic_value, sample, ...)
+    train: object  # the train state after this step's updates
+    buffer: object  # the replay buffer, this step's rows included
+    env_state: object  # the envs after this step: info["last_return"] and done of the episodes that ended
+    env_steps: jax.Array  # int32 (), transitions collected so far, this step's included
+    key: Optional[jax.Array]  # the step's own draw where the rule asks for one (draws_key), else None
+
+
+class HparamRule(NamedTuple):
+    """A rule that moves one of the agent's traced hyperparameters as training goes
+    (STAC's ``--beta auto`` and ``--beta bandit``, :mod:`stac_brax.algos.beta_rules`).
+
+    The agent that uses one declares it (``Agent.rule``); the loop carries its state in
+    ``LoopState.rule_state``, calls ``step`` after every vector step and logs ``metrics``
+    once per chunk. The state is a pytree of arrays (vmapped over runs, saved in the resume
+    state).
+    """
+
+    init: Callable  # (run key, hparams) -> (rule state, hparams the first step uses)
+    step: Callable  # (rule state, hparams, RuleStep) -> (rule state, hparams of the next step)
+    metrics: Callable  # (rule state, hparams) -> {name: float32 ()}, logged once per chunk
+    # The replay buffer also keeps, per row, the acting sample's log pi(a|s) (the warm-up's
+    # uniform density) and the time-limit flag; acting goes through Agent.sample.
+    stores_episodes: bool = False
+    draws_key: bool = False  # step needs a key of its own each vector step
+    summary_metrics: tuple = ()  # metrics whose last value the run's summary keeps as final_<name>
+
+
 class Agent(NamedTuple):
     """Pure functions of one algorithm; ``hparams`` is their default hyperparameters.
 
@@ -58,6 +89,10 @@ class Agent(NamedTuple):
     # (TrainState, obs (n, obs_dim), key, hparams) -> (action, log pi(action|obs)): the acting
     # policy's sample with its own log-prob (dropout as in acting); None where not provided.
     sample: Optional[Callable] = None
+    # A rule that moves a hyperparameter during training (HparamRule), or None.
+    rule: Optional[HparamRule] = None
+    # Metrics whose last value the run's summary keeps as final_<name> (a learned hyperparameter).
+    summary_metrics: tuple = ()
 
 
 def temperature_loss(log_alpha, log_prob, target_entropy):

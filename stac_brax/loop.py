@@ -11,13 +11,13 @@ metrics)``, a pure function that runs ``cfg.steps_per_chunk`` vector steps with
    are in the buffer, so updates per transition equal ``utd`` whatever num_envs,
 4. hands the returns of the episodes that just ended to the agent's
    ``on_episodes`` hook, if it has one (TOP-SAC's optimism bandit),
-5. with ``--beta auto``, adjusts STAC's beta when due from the critic's bias on
-   the recent finished episodes of the buffer (:mod:`stac_brax.adaptive_beta`);
-   with ``--beta bandit``, feeds the returns of the episodes that just ended to
-   a bandit over ``beta_bandit_arms`` and sets beta to its arm (:mod:`stac_brax.bandit`).
+5. runs the agent's hyperparameter rule, if it has one (``Agent.rule``, an
+   :class:`~stac_brax.agent.HparamRule`: STAC's ``--beta auto`` and ``--beta bandit``),
+   which may move the traced hyperparameters the next step uses.
 
 The loop is generic over the :class:`~stac_brax.agent.Agent` (STAC or a
-baseline of :mod:`stac_brax.algos`): it logs the agent's own ``metric_names``.
+baseline of :mod:`stac_brax.algos`): it logs the agent's own ``metric_names``
+and its rule's metrics.
 
 Vector steps past ``total_steps`` are skipped, so the last chunk stops on time
 with the same compiled program. Jit ``chunk`` once and call it chunk after chunk.
@@ -25,6 +25,7 @@ with the same compiled program. Jit ``chunk`` once and call it chunk after chunk
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import flax.struct
@@ -32,12 +33,9 @@ import jax
 import jax.numpy as jnp
 
 from stac_brax import envs
-from stac_brax import adaptive_beta, bandit, replay_buffer
+from stac_brax import replay_buffer
 from stac_brax.replay_buffer import ReplayBuffer, Transition
-from stac_brax.agent import Agent
-
-
-BANDIT_KEY_TAG = 0x62616E64  # --beta bandit's key: fold_in(run key, this) ("band")
+from stac_brax.agent import Agent, RuleStep
 
 
 @flax.struct.dataclass
@@ -50,26 +48,25 @@ class LoopState:
     hparams: object  # the agent's traced hyperparameters (algos.stac.STACHyperparams for STAC)
     key: jax.Array
     env_steps: jax.Array  # int32 (), transitions collected so far
-    # --beta auto: the controller's state (hparams.beta is the beta it sets); None (no leaves) otherwise.
-    beta_control: Optional[adaptive_beta.BetaControlState] = None
-    # --beta bandit: the bandit choosing beta (hparams.beta is its arm's beta); None otherwise.
-    beta_bandit: Optional[bandit.BanditState] = None
+    # The state of the agent's hyperparameter rule (Agent.rule); None (no leaves) without one.
+    rule_state: Optional[object] = None
+
+
+def stores_episodes(agent: Agent) -> bool:
+    """Whether the agent's rule reads episodes back from the buffer (replay_buffer's episode fields)."""
+    return agent.rule is not None and agent.rule.stores_episodes
 
 
 def init_loop_state(cfg, env, agent: Agent, key, hparams=None) -> LoopState:
     """Fresh envs, empty buffer of ``cfg.buffer_capacity`` rows, fresh networks; ``hparams``
-    (default: the agent's) with beta set to the bandit's first arm under --beta bandit."""
+    (default: the agent's) as the agent's rule, if any, starts them."""
     k_env, k_agent, k_loop = jax.random.split(key, 3)
     env_state = envs.batch_reset(env)(jax.random.split(k_env, cfg.num_envs))
-    # --beta auto reads episodes back from the buffer: it also stores log pi(a|s) and truncation.
     buffer = replay_buffer.init(cfg.buffer_capacity, env.observation_size, env.action_size,
-                                episode_fields=cfg.beta_is_auto)
-    hparams, beta_bandit = agent.hparams if hparams is None else hparams, None
-    if cfg.beta_is_bandit:
-        # Folded in, so that the other draws stay those of a run without it; with a tag far from
-        # small integers, since fold_in(key, i) equals split(key, n)[i] under partitionable threefry.
-        beta_bandit = bandit.init_bandit(jax.random.fold_in(key, BANDIT_KEY_TAG), len(cfg.beta_bandit_arms))
-        hparams = hparams.replace(beta=bandit_beta(cfg, beta_bandit))
+                                episode_fields=stores_episodes(agent))
+    hparams, rule_state = agent.hparams if hparams is None else hparams, None
+    if agent.rule is not None:
+        rule_state, hparams = agent.rule.init(key, hparams)
     return LoopState(
         env_state=env_state,
         buffer=buffer,
@@ -77,40 +74,12 @@ def init_loop_state(cfg, env, agent: Agent, key, hparams=None) -> LoopState:
         hparams=hparams,
         key=k_loop,
         env_steps=jnp.zeros((), jnp.int32),
-        beta_control=adaptive_beta.init_control_state() if cfg.beta_is_auto else None,
-        beta_bandit=beta_bandit,
+        rule_state=rule_state,
     )
-
-
-def bandit_beta(cfg, b: bandit.BanditState):
-    """--beta bandit: the beta of the arm in use, float32 ()."""
-    return jnp.asarray(cfg.beta_bandit_arms, jnp.float32)[b.arm]
 
 
 LOOP_METRICS = ("updates", "episodes", "train_return", "train_length")
 EPISODE_TOTALS = ("episodes", "train_return", "train_length")
-# --beta auto's chunk metrics (beta_metrics): beta after the chunk, adjustments so far, and the
-# latest adjustment's measurement.
-BETA_METRICS = ("beta", "beta_adjustments", "beta_bias", "beta_mu", "beta_return", "beta_bias_steps",
-                "beta_bias_ma")
-
-
-def beta_metrics(ls: LoopState) -> dict:
-    """--beta auto's state as metrics: current beta, adjustments so far, the latest measurement."""
-    control = ls.beta_control
-    values = (ls.hparams.beta, control.num_adjustments, control.bias, control.mean_mu, control.mean_return,
-              control.count, control.ma)
-    return {name: jnp.asarray(v, jnp.float32) for name, v in zip(BETA_METRICS, values)}
-
-
-def bandit_metrics(cfg, ls: LoopState) -> dict:
-    """--beta bandit's state as metrics: current beta, the beta expected under its arm
-    probabilities (what it has come to prefer; beta itself jumps between arms) and the
-    episodes it has been fed so far."""
-    probs = jax.nn.softmax(ls.beta_bandit.log_weights)
-    return {"beta": jnp.asarray(ls.hparams.beta, jnp.float32),
-            "beta_expected": jnp.sum(probs * jnp.asarray(cfg.beta_bandit_arms, jnp.float32)),
-            "beta_bandit_feedbacks": ls.beta_bandit.num_feedback.astype(jnp.float32)}
 
 
 def chunk_metric_names(agent: Agent) -> tuple:
@@ -121,10 +90,10 @@ def chunk_metric_names(agent: Agent) -> tuple:
 # -- the pieces of one vector step: the fused scan and the per-step python loop
 # (stac_brax.python_loop) are both built from these, so they cannot drift apart.
 
-def step_keys(key, adapt: bool = False):
+def step_keys(key, for_rule: bool = False):
     """One vector step's draws: ``(next loop key, k_act, k_random, k_update)``, and with
-    ``adapt`` (--beta auto) a fifth key for the rule's bootstrap actions."""
-    return tuple(jax.random.split(key, 5 if adapt else 4))
+    ``for_rule`` a fifth key for the agent's rule (``HparamRule.draws_key``)."""
+    return tuple(jax.random.split(key, 5 if for_rule else 4))
 
 
 def random_actions(key, num_envs: int, action_size: int):
@@ -132,9 +101,14 @@ def random_actions(key, num_envs: int, action_size: int):
     return jax.random.uniform(key, (num_envs, action_size), minval=-1.0, maxval=1.0)
 
 
+def random_action_log_prob(action_size: int) -> float:
+    """log density of a warm-up action, uniform on [-1, 1]^action_size: -action_size log 2."""
+    return -action_size * math.log(2.0)
+
+
 def store_step(buffer: ReplayBuffer, obs, action, env_state, log_prob=None) -> ReplayBuffer:
     """Inserts the vector step's (s, a, r, true s', terminated) rows, one per env, in env order;
-    with ``log_prob`` (n,) also log pi(a|s) and the truncation flag (--beta auto's buffer)."""
+    with ``log_prob`` (n,) also log pi(a|s) and the truncation flag (the buffer's episode fields)."""
     info = env_state.info
     extra = {} if log_prob is None else {"log_prob": log_prob, "truncated": info["truncated"]}
     return replay_buffer.insert(buffer, Transition(obs=obs, action=action, reward=env_state.reward,
@@ -172,8 +146,8 @@ def make_chunk(cfg, env, agent: Agent):
     updates_per_step = cfg.updates_per_vector_step
     step_env = envs.batch_step(env)
     update_metrics = tuple(agent.metric_names)
-    auto = cfg.beta_is_auto
-    rule = adaptive_beta.for_run(cfg) if auto else None
+    rule = agent.rule
+    keep_log_prob = stores_episodes(agent)
     stat_names = chunk_metric_names(agent)
 
     def run_updates(train, buffer: ReplayBuffer, hparams, key):
@@ -185,13 +159,13 @@ def make_chunk(cfg, env, agent: Agent):
         return train, {name: jnp.zeros((), jnp.float32) for name in update_metrics}
 
     def vector_step(ls: LoopState):
-        key, k_act, k_random, k_update, *k_adapt = step_keys(ls.key, adapt=auto)
+        key, k_act, k_random, k_update, *k_rule = step_keys(ls.key, for_rule=rule is not None and rule.draws_key)
         obs = ls.env_state.obs
         warming_up = ls.env_steps < cfg.start_steps
         log_prob = None
-        if auto:  # the buffer also keeps the acting sample's log pi(a|s); the warm-up's uniform density
+        if keep_log_prob:  # the buffer also keeps the acting sample's log pi(a|s); the warm-up's uniform density
             policy_action, policy_log_prob = agent.sample(ls.train, obs, k_act, ls.hparams)
-            log_prob = jnp.where(warming_up, adaptive_beta.uniform_log_prob(action_size), policy_log_prob)
+            log_prob = jnp.where(warming_up, random_action_log_prob(action_size), policy_log_prob)
         else:
             policy_action = agent.act(ls.train, obs, k_act, hparams=ls.hparams)
         action = jnp.where(warming_up, random_actions(k_random, num_envs, action_size), policy_action)
@@ -210,14 +184,11 @@ def make_chunk(cfg, env, agent: Agent):
         stats["updates"] = jnp.where(do_update, updates_per_step, 0).astype(jnp.float32)
         stats.update(episode_sums(env_state))
         new_ls = ls.replace(env_state=env_state, buffer=buffer, train=train, key=key, env_steps=env_steps)
-        if cfg.beta_is_bandit:  # the next vector step acts and updates with the newly drawn arm's beta
-            beta_bandit = bandit.bandit_on_episodes(ls.beta_bandit, env_state.info["last_return"], env_state.done)
-            new_ls = new_ls.replace(beta_bandit=beta_bandit,
-                                    hparams=ls.hparams.replace(beta=bandit_beta(cfg, beta_bandit)))
-        if auto:
-            control, beta = adaptive_beta.adapt(ls.beta_control, ls.hparams.beta, buffer, train, agent,
-                                                ls.hparams, env_steps, k_adapt[0], rule)
-            new_ls = new_ls.replace(beta_control=control, hparams=ls.hparams.replace(beta=beta))
+        if rule is not None:  # the next vector step acts and updates with the hyperparameters it sets
+            rule_state, hparams = rule.step(ls.rule_state, ls.hparams, RuleStep(
+                agent=agent, train=train, buffer=buffer, env_state=env_state, env_steps=env_steps,
+                key=k_rule[0] if k_rule else None))
+            new_ls = new_ls.replace(rule_state=rule_state, hparams=hparams)
         return new_ls, stats
 
     def idle_step(ls: LoopState):
@@ -231,10 +202,8 @@ def make_chunk(cfg, env, agent: Agent):
         ls, stats = jax.lax.scan(scan_body, ls, None, length=cfg.steps_per_chunk)
         sums = jax.tree_util.tree_map(jnp.sum, stats)
         metrics = chunk_averages(sums, update_metrics, ls.train)
-        if auto:
-            metrics.update(beta_metrics(ls))
-        if cfg.beta_is_bandit:
-            metrics.update(bandit_metrics(cfg, ls))
+        if rule is not None:
+            metrics.update(rule.metrics(ls.rule_state, ls.hparams))
         return ls, metrics
 
     return chunk

@@ -76,6 +76,8 @@ def _zeros(names) -> dict:
 
 def make_programs(cfg, env, agent) -> dict:
     """The un-jitted calls of one vector step, composed from ``loop``'s vector-step pieces."""
+    if agent.rule is not None:  # config.validate says so first, naming the flag
+        raise ValueError("the python loop runs no hyperparameter rule (Agent.rule); use the fused loop")
     num_envs, action_size = cfg.num_envs, env.action_size
     updates_per_step = cfg.updates_per_vector_step
     update_metrics = tuple(agent.metric_names)

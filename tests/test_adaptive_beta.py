@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from stac_brax import adaptive_beta as ab
-from stac_brax import replay_buffer
+from stac_brax import loop, replay_buffer
 from stac_brax.replay_buffer import Transition
 
 GAMMA, ALPHA = 0.9, 0.3
@@ -405,7 +405,7 @@ def test_make_config_defaults_for_16_envs_and_1000_step_episodes():
 
 
 def test_uniform_log_prob_is_the_warmup_density():
-    assert ab.uniform_log_prob(3) == pytest.approx(np.log(1 / 8))
+    assert loop.random_action_log_prob(3) == pytest.approx(np.log(1 / 8))
 
 
 def test_adapt_runs_with_the_real_stac_agent_under_jit():
@@ -463,11 +463,11 @@ def test_auto_beta_moves_within_bounds_is_logged_and_resumes_exactly(auto_progra
         assert row["beta_bias_steps"] > 0 and row["beta_bias_ma"] > 0
         assert abs(row["beta_bias"] - (row["beta_mu"] - row["beta_return"])) < 1e-3 * (1 + abs(row["beta_bias"]))
     assert float(full.loop_state.hparams.beta) == betas[-1]
-    assert int(full.loop_state.beta_control.num_adjustments) == 3
+    assert int(full.loop_state.rule_state.num_adjustments) == 3
 
     resumed = _runner.train(AUTO, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
     assert _without_timings(resumed.rows) == _without_timings(full.rows)
-    for a, b in ((resumed.loop_state.beta_control, full.loop_state.beta_control),
+    for a, b in ((resumed.loop_state.rule_state, full.loop_state.rule_state),
                  (resumed.loop_state.hparams.beta, full.loop_state.hparams.beta)):
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

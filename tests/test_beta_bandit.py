@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from stac_brax import bandit, cli, config, loop, report, runner
+from stac_brax.algos import beta_bandit, make_agent
 from tests.conftest import TINY, compiled_programs, snapshot_checkpoint, without_timings
 
 ARMS = (0.0, 0.5, 2.0)
@@ -32,20 +33,20 @@ def test_the_bandit_sets_beta_after_every_episode_logs_it_and_resumes_exactly(ba
     betas = [row["beta"] for row in rows]
     assert set(betas) <= set(ARMS)
     ls = full.loop_state
-    assert float(ls.hparams.beta) == ARMS[int(ls.beta_bandit.arm)] == betas[-1]  # the beta in use is its arm's
+    assert float(ls.hparams.beta) == ARMS[int(ls.rule_state.arm)] == betas[-1]  # the beta in use is its arm's
     # 3000 transitions of 4 envs whose episodes last at most 50 steps: 60 episodes or more.
-    assert int(ls.beta_bandit.num_feedback) == rows[-1]["beta_bandit_feedbacks"] >= 60
+    assert int(ls.rule_state.num_feedback) == rows[-1]["beta_bandit_feedbacks"] >= 60
     # Fed dozens of episode returns, the scores have moved apart from their equal start.
-    assert np.ptp(np.asarray(ls.beta_bandit.log_weights)) > 0
-    probs = np.exp(np.asarray(ls.beta_bandit.log_weights, np.float64))
+    assert np.ptp(np.asarray(ls.rule_state.log_weights)) > 0
+    probs = np.exp(np.asarray(ls.rule_state.log_weights, np.float64))
     expected = float(np.dot(probs / probs.sum(), ARMS))
     assert abs(rows[-1]["beta_expected"] - expected) < 1e-5
     assert full.summary["final_beta_expected"] == rows[-1]["beta_expected"]
 
     resumed = runner.train(BANDIT, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
     assert without_timings(resumed.rows) == without_timings(rows)
-    for x, y in zip(jax.tree_util.tree_leaves((resumed.loop_state.beta_bandit, resumed.loop_state.hparams)),
-                    jax.tree_util.tree_leaves((ls.beta_bandit, ls.hparams))):
+    for x, y in zip(jax.tree_util.tree_leaves((resumed.loop_state.rule_state, resumed.loop_state.hparams)),
+                    jax.tree_util.tree_leaves((ls.rule_state, ls.hparams))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
     assert full.summary["final_beta"] == betas[-1]
@@ -57,13 +58,13 @@ def test_every_finished_episode_feeds_the_bandit_once(bandit_programs):
     """Warm-up episodes included, as in TOP, which feeds its bandit after every episode."""
     setup, compiled = bandit_programs
     ls = compiled.init(jax.random.key(0), setup.agent.hparams)
-    assert float(ls.hparams.beta) == ARMS[int(ls.beta_bandit.arm)]  # from the start
+    assert float(ls.hparams.beta) == ARMS[int(ls.rule_state.arm)]  # from the start
     total = 0.0
     for _ in range(4):  # 800 transitions: the warm-up's 500 and 300 of training
-        before = int(ls.beta_bandit.num_feedback)
+        before = int(ls.rule_state.num_feedback)
         ls, metrics = compiled.chunk(ls)
         assert float(metrics["beta_bandit_feedbacks"]) - before == float(metrics["episodes"])
-        assert float(metrics["beta"]) == float(ls.hparams.beta) == ARMS[int(ls.beta_bandit.arm)]
+        assert float(metrics["beta"]) == float(ls.hparams.beta) == ARMS[int(ls.rule_state.arm)]
         total += float(metrics["episodes"])
     assert total >= 16
 
@@ -75,8 +76,8 @@ def test_a_vector_steps_episodes_update_the_bandit_one_by_one_in_env_order(bandi
     ls = loop.init_loop_state(cfg, setup.env, setup.agent, jax.random.key(3))
     returns = jnp.array([5.0, -2.0, 7.0, 1.0])
     done = jnp.array([1.0, 0.0, 1.0, 1.0])
-    fed = bandit.bandit_on_episodes(ls.beta_bandit, returns, done)
-    by_hand = ls.beta_bandit
+    fed = bandit.bandit_on_episodes(ls.rule_state, returns, done)
+    by_hand = ls.rule_state
     for r, d in zip(returns, done):
         if d:
             by_hand = bandit.bandit_episode_end(by_hand, r)
@@ -98,18 +99,19 @@ def test_the_bandit_draws_its_own_key_and_leaves_the_runs_other_draws_alone(band
     for k in jax.random.split(key, 3):
         taken.add(_data(k))
         taken.update(_data(kk) for kk in jax.random.split(k, 8))
-    own = jax.random.fold_in(key, loop.BANDIT_KEY_TAG)
+    own = jax.random.fold_in(key, beta_bandit.BANDIT_KEY_TAG)
     assert not ({_data(own)} | {_data(k) for k in jax.random.split(own, 2)}) & taken
     with_bandit = loop.init_loop_state(setup.cfg, setup.env, setup.agent, key)
-    without = loop.init_loop_state(fixed, setup.env, setup.agent, key)
-    assert without.beta_bandit is None
+    without = loop.init_loop_state(fixed, setup.env, make_agent(fixed, setup.env.observation_size,
+                                                                setup.env.action_size), key)
+    assert without.rule_state is None
     for x, y in zip(jax.tree_util.tree_leaves((with_bandit.train, with_bandit.env_state, with_bandit.key)),
                     jax.tree_util.tree_leaves((without.train, without.env_state, without.key))):
         np.testing.assert_array_equal(np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
             x.dtype, jax.dtypes.prng_key) else x), np.asarray(jax.random.key_data(y) if jax.dtypes.issubdtype(
             y.dtype, jax.dtypes.prng_key) else y))
     # Seeds start from arms of their own draws.
-    arms = {int(loop.init_loop_state(setup.cfg, setup.env, setup.agent, jax.random.key(s)).beta_bandit.arm)
+    arms = {int(loop.init_loop_state(setup.cfg, setup.env, setup.agent, jax.random.key(s)).rule_state.arm)
             for s in range(12)}
     assert len(arms) > 1
 
@@ -118,9 +120,9 @@ def test_seeds_batched_in_one_program_each_run_their_own_bandit(tmp_path):
     cfg = dataclasses.replace(BANDIT, seeds=2, total_steps=1000, eval_every=1000, checkpoint_every=None)
     batch = runner.train(cfg, out=str(tmp_path / "batch"), progress=False)
     ls = batch.loop_state
-    assert ls.beta_bandit.arm.shape == (2,) and ls.hparams.beta.shape == (2,)
-    np.testing.assert_array_equal(np.asarray(ls.hparams.beta), np.asarray(ARMS)[np.asarray(ls.beta_bandit.arm)])
-    assert not np.array_equal(np.asarray(ls.beta_bandit.log_weights[0]), np.asarray(ls.beta_bandit.log_weights[1]))
+    assert ls.rule_state.arm.shape == (2,) and ls.hparams.beta.shape == (2,)
+    np.testing.assert_array_equal(np.asarray(ls.hparams.beta), np.asarray(ARMS)[np.asarray(ls.rule_state.arm)])
+    assert not np.array_equal(np.asarray(ls.rule_state.log_weights[0]), np.asarray(ls.rule_state.log_weights[1]))
     assert [rows[-1]["beta"] for rows in batch.rows] == [float(b) for b in ls.hparams.beta]
 
 

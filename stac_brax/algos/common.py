@@ -25,7 +25,8 @@ import jax.numpy as jnp
 
 from stac_brax.networks import TanhGaussianPolicy, tanh_gaussian_log_prob_pre_tanh, tanh_gaussian_sample
 from stac_brax.replay_buffer import Transition
-from stac_brax.agent import UPDATE_METRICS, Agent, TrainState, adam, finish_update, initial_train_fields, optimizer_step
+from stac_brax.agent import (UPDATE_METRICS, Agent, HparamRule, TrainState, adam, finish_update, initial_train_fields,
+                             optimizer_step)
 
 # The baselines log agent.UPDATE_METRICS, with ``mu`` the mean critic value at the batch's (s, a)
 # over critics and quantiles and ``sigma`` their spread (std over critics / atoms), the baselines'
@@ -44,15 +45,18 @@ class BaselineHyperparams:
     alpha_lr: jax.Array
 
 
+# The traced hyperparameters of every algorithm, each the Config field of the same name.
+SHARED_HPARAMS = ("gamma", "polyak", "target_entropy", "critic_lr", "actor_lr", "alpha_lr")
+
+
+def shared_hparams(cfg) -> dict:
+    """{name: float32 ()} of :data:`SHARED_HPARAMS` from a resolved config."""
+    return {name: jnp.asarray(getattr(cfg, name), jnp.float32) for name in SHARED_HPARAMS}
+
+
 def baseline_hparams(cfg) -> BaselineHyperparams:
-    return BaselineHyperparams(
-        gamma=jnp.asarray(cfg.gamma, jnp.float32),
-        polyak=jnp.asarray(cfg.polyak, jnp.float32),
-        target_entropy=jnp.asarray(cfg.target_entropy, jnp.float32),
-        critic_lr=jnp.asarray(cfg.critic_lr, jnp.float32),
-        actor_lr=jnp.asarray(cfg.actor_lr, jnp.float32),
-        alpha_lr=jnp.asarray(cfg.alpha_lr, jnp.float32),
-    )
+    """The baselines' traced hyperparameters: the shared ones alone."""
+    return BaselineHyperparams(**shared_hparams(cfg))
 
 
 def soft_bellman_target(reward, terminated, next_value, next_log_prob, gamma, alpha):
@@ -99,7 +103,7 @@ def build_agent(cfg, obs_size: int, action_size: int, *, critic, bellman_target:
                 policy_value: Callable, critic_summary: Callable, hparams, policy=None, networks: Callable = None,
                 policy_dropout: bool = False, split_init_key: bool = True, init_extra: Callable = None,
                 metric_names: tuple = UPDATE_METRICS, extra_metrics: Callable = None,
-                on_episodes: Callable = None) -> Agent:
+                on_episodes: Callable = None, rule: HparamRule = None, summary_metrics: tuple = ()) -> Agent:
     """An Agent from the algorithm-specific critic pieces: the update skeleton of every algorithm.
 
     critic: a flax module, ``apply(params, obs, action, deterministic, rngs) -> pred``.
@@ -118,6 +122,9 @@ def build_agent(cfg, obs_size: int, action_size: int, *, critic, bellman_target:
     split_init_key: the networks are initialised from a split of the init key, the other
       half going to ``init_extra`` (the baselines); STAC's use the key itself.
     init_extra(key, fields) -> the train state with extra fields (TOP's bandit).
+    on_episodes, rule: the Agent's hook and hyperparameter rule (TOP-SAC's bandit; STAC's
+      --beta auto / bandit). summary_metrics: kept in the summary as final_<name>, with the
+      rule's own.
     """
     policy = make_policy(cfg, action_size) if policy is None else policy
     networks = (lambda hp: (policy, critic)) if networks is None else networks
@@ -207,4 +214,5 @@ def build_agent(cfg, obs_size: int, action_size: int, *, critic, bellman_target:
 
     return Agent(init=init, act=act, update=update, critic_value=critic_value, log_prob=log_prob,
                  td_target=td_target, hparams=hparams, metric_names=metric_names, on_episodes=on_episodes,
-                 sample=sample)
+                 sample=sample, rule=rule,
+                 summary_metrics=tuple(summary_metrics) + (rule.summary_metrics if rule is not None else ()))

@@ -11,7 +11,8 @@ built on the update skeleton every algorithm shares (:func:`stac_brax.algos.comm
 STAC gives it its critic, TD target (eq. 15), critic loss (eq. 17) and policy value
 (eq. 18), with the policy's dropout on. Hyperparameters that a sweep may vary (gamma,
 beta, polyak, target entropy, learning rates, the dropout rate) travel as the traced
-pytree :class:`STACHyperparams`.
+pytree :class:`STACHyperparams`. ``--beta auto`` and ``--beta bandit`` add a rule that
+moves beta during training (:data:`BETA_RULES`; the agent's ``rule``, run by the loop).
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ import jax
 import jax.numpy as jnp
 
 from stac_brax.agent import Agent, TrainState
-from stac_brax.algos.common import build_agent, soft_policy_loss
+from stac_brax.algos.beta_auto import make_rule as auto_rule
+from stac_brax.algos.beta_bandit import make_rule as bandit_rule
+from stac_brax.algos.common import build_agent, shared_hparams, soft_policy_loss
 from stac_brax.networks import GaussianCritic, TanhGaussianPolicy
 from stac_brax.replay_buffer import Transition
 
@@ -44,6 +47,9 @@ class STACHyperparams:
     dropout: Optional[jax.Array] = None
 
 
+# --beta NAME -> make_rule(cfg) -> HparamRule: the rules that move beta during training (the
+# names and their flags are config.BETA_RULES and each flag's option(rule=NAME)).
+BETA_RULES = {"auto": auto_rule, "bandit": bandit_rule}
 
 
 # -- the paper's equations, unit-tested on their own ---------------------------
@@ -109,19 +115,15 @@ def make_stac(cfg, obs_size: int, action_size: int) -> Agent:
         return pessimistic_value(mu, sigma, hp.beta)
 
     hparams = STACHyperparams(
-        gamma=jnp.asarray(cfg.gamma, jnp.float32),
-        # --beta auto or bandit: where its rule starts; the loop then moves it (stac_brax.loop).
+        **shared_hparams(cfg),
+        # --beta auto or bandit: where its rule starts; the rule then moves it.
         beta=jnp.asarray(cfg.initial_beta, jnp.float32),
-        polyak=jnp.asarray(cfg.polyak, jnp.float32),
-        target_entropy=jnp.asarray(cfg.target_entropy, jnp.float32),
-        critic_lr=jnp.asarray(cfg.critic_lr, jnp.float32),
-        actor_lr=jnp.asarray(cfg.actor_lr, jnp.float32),
-        alpha_lr=jnp.asarray(cfg.alpha_lr, jnp.float32),
         dropout=jnp.asarray(cfg.dropout, jnp.float32) if cfg.dropout > 0 else None,
     )
+    rule = BETA_RULES[cfg.beta](cfg) if isinstance(cfg.beta, str) else None
     # Monte-Carlo dropout in the policy too, when acting and in the update; the networks are
     # initialised from the init key itself.
     return build_agent(cfg, obs_size, action_size, critic=critic, bellman_target=bellman_target,
                        critic_loss=critic_loss, policy_value=policy_value, critic_summary=lambda pred: pred,
                        hparams=hparams, policy=policy, networks=networks, policy_dropout=True,
-                       split_init_key=False)
+                       split_init_key=False, rule=rule)

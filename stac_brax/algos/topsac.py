@@ -95,4 +95,5 @@ def make_topsac(cfg, obs_size: int, action_size: int):
     return build_agent(cfg, obs_size, action_size, critic=critic, bellman_target=bellman_target,
                        critic_loss=quantile_huber_loss, policy_value=policy_value, critic_summary=critic_summary,
                        hparams=baseline_hparams(cfg), init_extra=init_extra, metric_names=TOP_METRICS,
-                       extra_metrics=lambda state: {"beta": beta_of(state)}, on_episodes=on_episodes)
+                       extra_metrics=lambda state: {"beta": beta_of(state)}, on_episodes=on_episodes,
+                       summary_metrics=("beta",))
