@@ -17,8 +17,7 @@ import jax
 
 from stac_brax import envs
 from stac_brax import config as config_lib
-from stac_brax import compile_cache, distributed, python_loop, sweep
-from stac_brax.config import Config
+from stac_brax import compile_cache, distributed, memory, python_loop, sweep
 from stac_brax.eval_rollouts import make_evaluate
 from stac_brax.loop import LoopState, init_loop_state, make_chunk
 from stac_brax.run_setup import Setup
@@ -43,14 +42,14 @@ class Compiled(NamedTuple):
         return {}
 
 
-def _run_axes(cfg: Config):
+def _run_axes(agent):
     """vmap axes of a batched LoopState: everything per run but the shared step counter.
 
     Keeping ``env_steps`` unbatched keeps the loop's ``lax.cond``s (warm-up,
     past total_steps) real branches instead of selects that would run both.
     """
     return LoopState(env_state=0, buffer=0, train=0, hparams=0, key=0, env_steps=None,
-                     beta_control=0 if cfg.beta_is_auto else None, beta_bandit=0 if cfg.beta_is_bandit else None)
+                     rule_state=None if agent.rule is None else 0)
 
 
 class BackgroundCompile:
@@ -108,7 +107,7 @@ def compile_run(setup: Setup, devices=None, specs: Optional[list] = None,
         init_fn, chunk_fn, evaluate_fn = init_one, chunk_one, evaluate_one
     else:
         key, hparams = sweep.run_keys(specs), sweep.stacked_hparams(agent.hparams, specs)
-        axes = _run_axes(cfg)
+        axes = _run_axes(agent)
         init_fn = jax.vmap(init_one, out_axes=axes)
         chunk_fn = jax.vmap(chunk_one, in_axes=(axes,), out_axes=(axes, 0))
         evaluate_fn = jax.vmap(evaluate_one)
@@ -117,7 +116,7 @@ def compile_run(setup: Setup, devices=None, specs: Optional[list] = None,
         mesh, used = distributed.env_mesh(cfg.num_envs, devices)
         if mesh is not None:
             # Every device holds the buffer and networks, and its share of the envs.
-            distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, 1), 1,
+            memory.check_device_memory(memory.bytes_per_run(cfg, state_shape, 1), 1,
                                             mesh.devices.flat, replicated=True)
             init, chunk, evaluate = distributed.compile_env_sharded(
                 init_fn, chunk_fn, evaluate_fn, key, hparams, state_shape, mesh, cfg.num_envs)
@@ -125,7 +124,7 @@ def compile_run(setup: Setup, devices=None, specs: Optional[list] = None,
     if len(specs) > 1:
         # A host (Gymnasium) env steps through a callback on the host: not split over devices.
         mesh, used = distributed.run_mesh(len(specs), jax.local_devices()[:1] if envs.is_host_env(cfg.env) else devices)
-        distributed.check_device_memory(distributed.bytes_per_run(cfg, state_shape, len(specs)), len(specs),
+        memory.check_device_memory(memory.bytes_per_run(cfg, state_shape, len(specs)), len(specs),
                                         mesh.devices.flat if mesh is not None else jax.local_devices()[:1])
         if mesh is not None:
             init, chunk, evaluate = distributed.compile_sharded(init_fn, chunk_fn, evaluate_fn, key, hparams,
@@ -155,17 +154,7 @@ def compile_announced(setup: Setup, announce: bool = True, specs: Optional[list]
     (:mod:`stac_brax.compile_cache`), keyed by the config's program-relevant fields.
     """
     cfg = setup.cfg
-    fields = cfg.to_dict()
-    if cfg.algo == "stac":  # its nonzero rate is traced; the baselines' is built into their critics
-        fields["dropout"] = cfg.dropout > 0
-        fields["beta_auto"] = cfg.beta_is_auto  # a numeric beta is traced; the rule is compiled in
-        if cfg.beta_is_bandit:
-            fields["beta_bandit"] = True
-    for rule, names in config_lib.BETA_RULE_OPTIONS.items():  # a rule's settings matter only where it runs
-        if cfg.beta != rule:
-            for name in names:
-                fields.pop(name)
-    key = compile_cache.program_key(fields, PROGRAM_NEUTRAL_FIELDS)
+    key = compile_cache.program_key(config_lib.program_fields(cfg), PROGRAM_NEUTRAL_FIELDS)
     if announce:
         last = compile_cache.last_seconds(key)
         runs = len(specs if specs is not None else sweep.runs(cfg))

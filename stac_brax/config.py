@@ -12,36 +12,45 @@ import math
 from dataclasses import dataclass
 from typing import Optional, Union
 
+from stac_brax.envs.tasks import GYM_PREFIX, TASKS, task_of
+
 ALGORITHMS = ("stac", "sac", "droq", "tqc", "topsac", "redq")
 LOOPS = ("fused", "python")
 
 
 @dataclass(frozen=True)
 class EnvPreset:
-    """Per-environment values from the paper's Table 5 and section 6."""
+    """Per-task values from the paper's Table 5 and section 6, for a task of :data:`envs.tasks.TASKS`."""
 
+    task: str  # the task's name in envs.tasks.TASKS
     target_entropy: float
     beta: float
     dropout: float
     total_steps: int
     tqc_drop: int  # TQC's quantiles dropped per critic, out of 25 (Table 5's n_drop)
-    gym_id: str  # the task's Gymnasium id, the name Table 5 gives
-    episode_length: int = 1000  # the Gymnasium id's registered time limit
+
+    @property
+    def gym_id(self) -> str:
+        """The task's Gymnasium id, the name Table 5 gives."""
+        return TASKS[self.task].gym_id
+
+    @property
+    def episode_length(self) -> int:
+        """The task's Gymnasium time limit (1600 and 2000 steps for the BipedalWalkers)."""
+        return TASKS[self.task].episode_length
 
 
-# Table 5 (target entropy, beta, dropout, TQC quantile drop); 300k steps, 50k for the pendulum;
-# Gymnasium's time limits (BipedalWalker's 1600 and 2000 steps, 1000 for the MuJoCo tasks).
-PRESETS = {
-    "ant": EnvPreset(-4.0, 0.5, 0.01, 300_000, 5, "Ant-v4"),
-    "halfcheetah": EnvPreset(-3.0, 0.25, 0.0, 300_000, 0, "HalfCheetah-v4"),
-    "hopper": EnvPreset(-1.0, 0.5, 0.005, 300_000, 5, "Hopper-v4"),
-    "humanoid": EnvPreset(-8.0, 1.0, 0.01, 300_000, 12, "Humanoid-v4"),
-    "inverted_double_pendulum": EnvPreset(-1.0, 1.0, 0.01, 50_000, 3, "InvertedDoublePendulum-v4"),
-    "walker2d": EnvPreset(-3.0, 0.5, 0.0, 300_000, 5, "Walker2d-v4"),
-    "BipedalWalker-v3": EnvPreset(-2.0, 0.5, 0.005, 300_000, 3, "BipedalWalker-v3", 1600),
-    "BipedalWalkerHardcore-v3": EnvPreset(-2.0, 0.0, 0.0, 300_000, 1, "BipedalWalkerHardcore-v3", 2000),
-}
-_PRESET_BY_GYM_ID = {preset.gym_id.lower(): preset for preset in PRESETS.values()}
+# Table 5 (target entropy, beta, dropout, TQC quantile drop); 300k steps, 50k for the pendulum.
+PRESETS = {preset.task: preset for preset in (
+    EnvPreset("ant", -4.0, 0.5, 0.01, 300_000, 5),
+    EnvPreset("halfcheetah", -3.0, 0.25, 0.0, 300_000, 0),
+    EnvPreset("hopper", -1.0, 0.5, 0.005, 300_000, 5),
+    EnvPreset("humanoid", -8.0, 1.0, 0.01, 300_000, 12),
+    EnvPreset("inverted_double_pendulum", -1.0, 1.0, 0.01, 50_000, 3),
+    EnvPreset("walker2d", -3.0, 0.5, 0.0, 300_000, 5),
+    EnvPreset("BipedalWalker-v3", -2.0, 0.5, 0.005, 300_000, 3),
+    EnvPreset("BipedalWalkerHardcore-v3", -2.0, 0.0, 0.0, 300_000, 1),
+)}
 DEFAULT_EPISODE_LENGTH = 1000
 # Baselines' dropout when --dropout is not given: DroQ's 0.01 (Table 4), none for the others.
 BASELINE_DROPOUT = {"sac": 0.0, "droq": 0.01, "tqc": 0.0, "topsac": 0.0, "redq": 0.0}
@@ -183,8 +192,8 @@ class Config:
         """Table 5's values for the env's task; faster variants (``hopper_fast``),
         Brax's versions (``brax:hopper``) and the Gymnasium originals through the
         bridge (``gym:Hopper-v4``) of a paper task take that task's."""
-        name = self.env.removeprefix("brax:").removeprefix("gym:").removesuffix("_fast")
-        return PRESETS.get(name) or _PRESET_BY_GYM_ID.get(name.lower())
+        task = task_of(self.env)
+        return PRESETS[task.name] if task is not None else None
 
     @property
     def beta_is_auto(self) -> bool:
@@ -269,11 +278,11 @@ class Config:
 
 def _registered_time_limit(env: str) -> int:
     """A ``gym:<id>`` env's registered max_episode_steps; 1000 for every other env."""
-    if env.startswith("gym:"):
+    if env.startswith(GYM_PREFIX):
         import gymnasium
 
         try:
-            limit = gymnasium.spec(env.removeprefix("gym:")).max_episode_steps
+            limit = gymnasium.spec(env.removeprefix(GYM_PREFIX)).max_episode_steps
         except gymnasium.error.Error:  # an unknown id: refused later, by name, when the env is built
             limit = None
         if limit:
@@ -325,6 +334,24 @@ def not_settings() -> frozenset:
 # Each adaptive-beta rule's own flags; set away from their defaults under another --beta they would do nothing.
 BETA_RULE_OPTIONS = {rule: tuple(f.name for f in dataclasses.fields(Config) if f.metadata["rule"] == rule)
                      for rule in BETA_RULES}
+
+
+def program_fields(cfg: Config) -> dict:
+    """The config as the compiled programs see it, for the compile-time record's key
+    (:mod:`stac_brax.compile_cache`): STAC's nonzero dropout rate and numeric beta are traced
+    (only dropout's being on and a beta rule's name shape the program; the baselines' rate is
+    built into their critics), and a beta rule's settings count only where that rule runs."""
+    fields = cfg.to_dict()
+    if cfg.algo == "stac":
+        fields["dropout"] = cfg.dropout > 0
+        fields["beta_auto"] = cfg.beta_is_auto
+        if cfg.beta_is_bandit:
+            fields["beta_bandit"] = True
+    for rule, names in BETA_RULE_OPTIONS.items():
+        if cfg.beta != rule:
+            for name in names:
+                fields.pop(name)
+    return fields
 
 
 def _beta_rule_defaults() -> dict:

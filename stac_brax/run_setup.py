@@ -14,9 +14,9 @@ import jax
 
 from stac_brax import envs
 from stac_brax import config as config_lib
-from stac_brax import distributed, loggers, sweep
+from stac_brax import distributed, loggers, memory, sweep
 from stac_brax.config import Config, ConfigError
-from stac_brax.loop import init_loop_state
+from stac_brax.loop import init_loop_state, stores_episodes
 from stac_brax.replay_buffer import buffer_bytes
 from stac_brax.algos import make_agent
 
@@ -33,23 +33,24 @@ class Setup(NamedTuple):
     eval_env: object  # evaluation envs: the same MJX env, separate instances for a host-side env
 
 
-def check_memory(cfg: Config, env, runs: int = 1) -> None:
+def check_memory(cfg: Config, env, runs: int = 1, episode_fields: bool = False) -> None:
     """Refuses a replay buffer, env batch or eval batch that would not fit in free memory.
 
     ``runs``: runs trained together (seeds x sweep settings), each with its own
-    buffer, envs and eval batch.
+    buffer, envs and eval batch. ``episode_fields``: the buffer also keeps the agent's
+    rule's episode fields (``loop.stores_episodes``).
     """
     per_env = sum(x.size * x.dtype.itemsize for x in
                   jax.tree_util.tree_leaves(jax.eval_shape(env.reset, jax.random.key(0))))
     # Eval keeps per-step reward, log-prob, mu and alive (float32) for every episode.
     needs = {
         f"replay buffer of {cfg.buffer_capacity} transitions": buffer_bytes(
-            cfg.buffer_capacity, env.observation_size, env.action_size, episode_fields=cfg.beta_is_auto),
+            cfg.buffer_capacity, env.observation_size, env.action_size, episode_fields=episode_fields),
         f"batch of {cfg.num_envs} training envs": cfg.num_envs * per_env,
         f"evaluation batch of {cfg.eval_episodes} episodes": cfg.eval_episodes * (
             2 * per_env + cfg.episode_length * 4 * 4),
     }
-    have = distributed.available_memory_bytes()
+    have = memory.available_memory_bytes()
     if runs > 1 and runs * sum(needs.values()) > MEMORY_FRACTION * have:
         raise ConfigError(f"{runs} runs (seeds x sweep settings) need {runs * sum(needs.values()) / 2**30:.2f} GiB "
                           f"for their replay buffers, envs and eval batches, but only {have / 2**30:.2f} GiB is free; "
@@ -85,8 +86,8 @@ def prepare(cfg: Config) -> Setup:
             raise ConfigError(str(err)) from None
         cfg = cfg.resolved(action_size=env.action_size)
         config_lib.validate(cfg)
-        check_memory(cfg, env, runs=len(sweep.runs(cfg)))
-        agent = make_agent(cfg, env.observation_size, env.action_size)
+        agent = make_agent(cfg, env.observation_size, env.action_size)  # builds modules only: nothing is traced
+        check_memory(cfg, env, runs=len(sweep.runs(cfg)), episode_fields=stores_episodes(agent))
         eval_env = env.for_evaluation() if hasattr(env, "for_evaluation") else env
     return Setup(cfg, env, agent, eval_env)
 
@@ -95,9 +96,4 @@ def checkpoint_bytes(setup: Setup) -> int:
     """Bytes a run's files need on disk at a checkpoint: the resume file (the whole loop state)
     and the final checkpoint (the train state), for every run of the batch; traced, not compiled."""
     state = jax.eval_shape(lambda key: init_loop_state(setup.cfg, setup.env, setup.agent, key), jax.random.key(0))
-
-    def nbytes(tree):
-        return sum(x.size * (8 if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x.dtype.itemsize)
-                   for x in jax.tree_util.tree_leaves(tree))
-
-    return len(sweep.runs(setup.cfg)) * (nbytes(state) + nbytes(state.train))
+    return len(sweep.runs(setup.cfg)) * (memory.tree_bytes(state) + memory.tree_bytes(state.train))

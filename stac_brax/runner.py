@@ -21,7 +21,7 @@ import numpy as np
 
 from stac_brax import envs
 from stac_brax import config as config_lib
-from stac_brax import distributed, loggers, provenance, python_loop, replay_buffer, run_io, sweep
+from stac_brax import distributed, loggers, provenance, python_loop, replay_buffer, run_io, run_state, sweep
 from stac_brax.config import Config, ConfigError
 # The steps before training, where a run is set up and compiled; named here too, as the API of one run.
 from stac_brax.compiling import BackgroundCompile, Compiled, compile_announced, compile_run  # noqa: F401
@@ -169,6 +169,7 @@ class _Run:
     loggers: dict  # run directory -> its loggers
     host_env: object = None  # the training env where it steps on the host (checkpoints carry its envs)
     checkpointed: Optional[int] = None  # transitions of the last resume checkpoint on disk (None: none yet)
+    summary_metrics: tuple = ()  # the agent's: metrics the summary keeps as final_<name>
 
     @property
     def batched(self) -> bool:
@@ -198,10 +199,10 @@ def _locate(cfg: Config, out, write: bool, resume, overwrite: bool, share) -> tu
         return run_dir, None
     run_dir = Path(resume)
     if share is None:
-        run_io.check_resumable(run_dir, check_lock=distributed.is_lead())
+        run_state.check_resumable(run_dir, check_lock=distributed.is_lead())
         if write and distributed.is_lead():
             run_io.lock(run_dir)  # now, not after compiling: a second --resume is refused from here on
-    return run_dir, run_io.read_run_state(resume_file(run_dir, share))  # a corrupt file fails before compiling
+    return run_dir, run_state.read_run_state(resume_file(run_dir, share))  # a corrupt file fails before compiling
 
 
 def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: Path, saved, write: bool,
@@ -231,7 +232,7 @@ def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: 
         # The host envs init has just reset: kept apart, as the template's big arrays are
         # released while the stored ones replace them.
         fresh_envs = jax.tree_util.tree_map(lambda x: x.copy(), loop_state.env_state) if host_resume else None
-        loop_state, progress = run_io.restore_run_state(saved, loop_state, release_template=True)
+        loop_state, progress = run_state.restore_run_state(saved, loop_state, release_template=True)
         counters = Counters(**progress)
         if exact_host:
             try:
@@ -251,7 +252,8 @@ def _start(cfg: Config, setup: Setup, compiled: Compiled, specs: list, run_dir: 
     first_step = counters.env_steps + 1 if saved is not None else 0  # events past the checkpoint are redone
     run_loggers = {d: loggers.for_run(cfg, d, r, first_step) if writes else [] for d, r in zip(run_dirs, rows)}
     run = _Run(cfg, specs, share, compiled, run_dir, run_dirs, write, writes, k_eval, checkpoint_every, counters,
-               rows, run_loggers, host_env, checkpointed=counters.env_steps if saved is not None else None)
+               rows, run_loggers, host_env, checkpointed=counters.env_steps if saved is not None else None,
+               summary_metrics=setup.agent.summary_metrics)
     return run, loop_state
 
 
@@ -379,7 +381,7 @@ def _checkpoint(run: _Run, loop_state, env_steps: int) -> None:
     host_state = distributed.host_view(loop_state)  # every process joins the gather
     if run.writes:
         host_envs = run.host_env.host_state(host_state.env_state.obs) if hasattr(run.host_env, "host_state") else None
-        run_io.save_run_state(resume_file(run.run_dir, run.share), host_state, dataclasses.asdict(run.counters),
+        run_state.save_run_state(resume_file(run.run_dir, run.share), host_state, dataclasses.asdict(run.counters),
                               host_envs=host_envs)
         run.checkpointed = env_steps
         if run.share is None:
@@ -405,7 +407,7 @@ def _write_outputs(run: _Run, loop_state) -> tuple:
     summaries = []
     for spec, run_rows, d in zip(run.specs, run.rows, run.run_dirs):
         train_state = jax.tree_util.tree_map(lambda x: x[spec.index], final_train) if run.batched else final_train
-        summary = {"env_steps": env_steps, **_return_summary(run_rows), **timing,
+        summary = {"env_steps": env_steps, **_return_summary(run_rows, run.summary_metrics), **timing,
                    "env_steps_per_second": round(len(run.specs) * env_steps / max(run.counters.train_seconds, 1e-9),
                                                  1),
                    "updates": int(train_state.num_updates),
@@ -464,15 +466,14 @@ def _print_done(run: _Run, summary: dict) -> None:
     )
 
 
-def _return_summary(rows: list[dict]) -> dict:
+def _return_summary(rows: list[dict], final_metrics: tuple = ()) -> dict:
+    """Final and run-average eval return, and the last value of each of ``final_metrics`` as
+    ``final_<name>`` (the hyperparameters an agent learns, ``Agent.summary_metrics``)."""
     if not rows:
         return {"final_eval_return": None, "final_eval_return_std": None, "mean_eval_return": None}
     summary = {"final_eval_return": rows[-1]["eval_return"], "final_eval_return_std": rows[-1]["eval_return_std"],
                "mean_eval_return": float(np.mean([r["eval_return"] for r in rows]))}
-    if "beta" in rows[-1]:  # a learned beta (--beta auto or bandit; TOP-SAC's optimism)
-        summary["final_beta"] = rows[-1]["beta"]
-    if "beta_expected" in rows[-1]:  # --beta bandit: the beta its arm probabilities expect
-        summary["final_beta_expected"] = rows[-1]["beta_expected"]
+    summary.update({f"final_{name}": rows[-1][name] for name in final_metrics if name in rows[-1]})
     return summary
 
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stac_brax import distributed, run_io, runner, sweep
+from stac_brax import distributed, memory, run_io, runner, sweep
 from stac_brax.config import Config, ConfigError
 from stac_brax.loop import LoopState
 from tests.conftest import TINY
@@ -84,11 +84,11 @@ def test_loop_state_shardings_split_every_leaf_but_the_step_counter():
 
 
 def test_a_batch_too_big_for_each_device_is_refused_with_what_it_needs(monkeypatch):
-    monkeypatch.setattr(distributed, "available_memory_bytes", lambda: 2**30)
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda: 2**30)
     with pytest.raises(ConfigError, match=r"8 runs over 1 device \(cpu\): each device holds 8 runs and needs "
                                           r"2.00 GiB .* only 1.00 GiB is free per device"):
-        distributed.check_device_memory(2**28, 8, jax.devices()[:1])
-    distributed.check_device_memory(2**24, 8, jax.devices()[:1])  # 128 MiB of 1 GiB: fits
+        memory.check_device_memory(2**28, 8, jax.devices()[:1])
+    memory.check_device_memory(2**24, 8, jax.devices()[:1])  # 128 MiB of 1 GiB: fits
 
 
 def test_one_process_is_the_lead_and_sees_its_arrays_as_they_are(monkeypatch):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from stac_brax.algos import make_agent
-from stac_brax import distributed, replay_buffer, report, run_io, runner, sweep
+from stac_brax import distributed, memory, replay_buffer, report, run_io, runner, sweep
 from stac_brax.config import ConfigError
 from tests.conftest import TINY, snapshot_checkpoint, without_timings
 
@@ -83,7 +83,7 @@ def test_stacked_hparams_carry_each_runs_values(batch_setup):
 
 
 def test_a_batch_too_big_for_memory_is_refused_with_what_it_needs(monkeypatch):
-    monkeypatch.setattr(distributed, "available_memory_bytes", lambda: 2**30)
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda: 2**30)
     cfg = dataclasses.replace(TINY, seeds=10, sweep=("beta=0,0.25,0.5,1",), buffer_size=1_000_000,
                               total_steps=1_000_000)
     with pytest.raises(ConfigError, match=r"40 runs .* need [0-9.]+ GiB .* only 1.00 GiB is free"):
