@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.pinned import launch_all, trainer_import_error, usable_cores
-from stac_brax import run_io
+from stac_brax import run_io, run_state
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ((16, Fraction(1)), (64, Fraction(1, 4)), (256, Fraction(1, 16)))
@@ -53,7 +53,7 @@ def config_name(num_envs: int, utd: Fraction) -> str:
 def run_command(env: str, num_envs: int, utd: Fraction, seed: int, updates: int, evals: int, run_dir: Path,
                 start_steps: int = 10_000) -> list:
     """The train.py command line of one run (or its resume, if it left a checkpoint)."""
-    if run_io.existing_resume_path(run_dir / run_io.RESUME_FILE):
+    if run_state.existing_resume_path(run_dir / run_io.RESUME_FILE):
         return [sys.executable, str(ROOT / "train.py"), "--resume", str(run_dir), "--no_progress"]
     total = start_steps + int(updates / utd)
     return [sys.executable, str(ROOT / "train.py"), "--env", env, "--num_envs", str(num_envs),

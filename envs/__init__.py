@@ -14,46 +14,52 @@ Names:
     ``envs.gym_v4.VARIANTS``);
   * Brax's stock envs as ``brax:<name>`` (``brax:humanoid``), and under their
     plain name where it does not collide with the above (``inverted_pendulum``).
+
+The paper's tasks themselves are :data:`envs.tasks.TASKS`. Brax, MuJoCo and the
+submodules load on first use, so that the registry reads without them.
 """
 
 from __future__ import annotations
 
 import contextlib
-import io
+import importlib
 import os
 import sys
 import warnings
 
-# mujoco.mjx prints "Failed to import warp" (its optional GPU backend) on every
-# first import on a CPU machine; it is noise for our users, so import it quietly.
-with contextlib.redirect_stdout(io.StringIO()):
-    from brax import envs as _brax
+from .tasks import BRAX_PREFIX, GYM_PREFIX, TASKS, task_of  # noqa: F401
 
-import jax
-
-from . import gym_v4
-from .wrappers import EpisodeWrapper
-
-# The paper's tasks under this project's names, with their Gymnasium ids.
-PAPER_TASKS = {
-    "ant": "Ant-v4",
-    "halfcheetah": "HalfCheetah-v4",
-    "hopper": "Hopper-v4",
-    "humanoid": "Humanoid-v4",
-    "inverted_double_pendulum": "InvertedDoublePendulum-v4",
-    "walker2d": "Walker2d-v4",
-}
+# The paper's MJX tasks under this project's names, with their Gymnasium ids.
+PAPER_TASKS = {task.name: task.gym_id for task in TASKS.values() if not task.bridged}
 _GYM_ALIASES = {gym_id.lower(): name for name, gym_id in PAPER_TASKS.items()}
-BRAX_PREFIX = "brax:"
-GYM_PREFIX = "gym:"
 # The paper's Box2D tasks have no JAX implementation: Gymnasium's own envs, stepped
 # through the host-callback bridge (envs/gym_bridge.py) under their plain ids.
-BRIDGED_TASKS = ("BipedalWalker-v3", "BipedalWalkerHardcore-v3")
+BRIDGED_TASKS = tuple(task.name for task in TASKS.values() if task.bridged)
 _BRIDGED = {gym_id.lower(): gym_id for gym_id in BRIDGED_TASKS}
+_SUBMODULES = ("gym_bridge", "gym_v4", "host_call", "quiet_import", "tasks", "wrappers")
+
+
+def __getattr__(name):
+    """The submodules and EpisodeWrapper, imported on first use (they import Brax and MuJoCo)."""
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
+    if name == "EpisodeWrapper":
+        from .wrappers import EpisodeWrapper
+
+        return EpisodeWrapper
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _brax():
+    from .quiet_import import brax_envs
+
+    return brax_envs()
 
 
 def _own_tasks() -> dict:
     """This project's MJX tasks: name -> (class, physics-option overrides)."""
+    from . import gym_v4
+
     tasks = {name: (cls, {}) for name, cls in gym_v4.TASKS.items()}
     tasks.update(gym_v4.VARIANTS)
     return tasks
@@ -61,7 +67,7 @@ def _own_tasks() -> dict:
 
 def available() -> list[str]:
     """All names :func:`make` accepts (aliases excluded), sorted."""
-    brax_names = set(_brax._envs)
+    brax_names = set(_brax()._envs)
     own = set(_own_tasks())
     return sorted(own | (brax_names - own) | {BRAX_PREFIX + n for n in brax_names} | set(BRIDGED_TASKS))
 
@@ -119,7 +125,9 @@ def make(name: str, episode_length: int = 1000, backend: str = "mjx", **kwargs):
             cls, options = own[name]
             env = cls(**{**options, **kwargs})
         else:
-            env = _brax.get_environment(name.removeprefix(BRAX_PREFIX), backend=backend, **kwargs)
+            env = _brax().get_environment(name.removeprefix(BRAX_PREFIX), backend=backend, **kwargs)
+    from .wrappers import EpisodeWrapper
+
     return EpisodeWrapper(env, episode_length=episode_length)
 
 
@@ -129,11 +137,15 @@ def batch_reset(env):
     Envs written for one instance (MJX/Brax) are vmapped; an env that steps a
     whole batch itself (a host-callback bridge) provides ``batch_reset``.
     """
+    import jax
+
     return env.batch_reset if hasattr(env, "batch_reset") else jax.vmap(env.reset)
 
 
 def batch_step(env):
     """``step(states, actions (B, action_size)) -> State`` for a batch of ``env`` (see batch_reset)."""
+    import jax
+
     return env.batch_step if hasattr(env, "batch_step") else jax.vmap(env.step)
 
 
@@ -155,6 +167,6 @@ def _quiet_construction():
 
 
 __all__ = [
-    "BRAX_PREFIX", "BRIDGED_TASKS", "GYM_PREFIX", "PAPER_TASKS", "EpisodeWrapper", "available", "batch_reset",
-    "batch_step", "canonical_name", "is_host_env", "make",
+    "BRAX_PREFIX", "BRIDGED_TASKS", "GYM_PREFIX", "PAPER_TASKS", "TASKS", "EpisodeWrapper", "available",
+    "batch_reset", "batch_step", "canonical_name", "is_host_env", "make", "task_of",
 ]

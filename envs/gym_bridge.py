@@ -71,6 +71,10 @@ import threading
 import warnings
 from typing import Optional
 
+from .quiet_import import brax_envs
+
+brax_envs()  # brax and mujoco.mjx imported quietly, before the imports below
+
 import gymnasium as gym
 import jax
 import jax.numpy as jnp

@@ -40,6 +40,10 @@ from __future__ import annotations
 import importlib.resources
 from typing import ClassVar
 
+from .quiet_import import brax_envs
+
+brax_envs()  # brax and mujoco.mjx imported quietly, before the imports below
+
 import jax
 import jax.numpy as jnp
 import mujoco

@@ -10,6 +10,10 @@ a fresh initial state with a fresh key carried in ``info["reset_rng"]``.
 
 from __future__ import annotations
 
+from .quiet_import import brax_envs
+
+brax_envs()  # brax and mujoco.mjx imported quietly, before the imports below
+
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper

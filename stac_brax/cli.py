@@ -105,9 +105,9 @@ _CLI_ONLY = ("resume", "overwrite", "no_progress", "compile_cache", "no_compile_
 
 def resume_config(run_dir: str, explicit: dict, check_lock: bool = True) -> Config:
     """The stored config of ``run_dir``; refuses flags that disagree with it."""
-    from stac_brax import run_io
+    from stac_brax import run_io, run_state
 
-    run_io.check_resumable(run_dir, check_lock=check_lock)
+    run_state.check_resumable(run_dir, check_lock=check_lock)
     stored = run_io.load_config(run_dir)
     for name, value in explicit.items():
         if name in _CLI_ONLY:
@@ -201,6 +201,12 @@ def _main(argv) -> int:
         print(f"train.py: diverged: {err}", file=sys.stderr)
         return 3
     return 0
+
+
+def one_line(err: BaseException) -> str:
+    """An error's message on one line, at most 300 characters."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
 
 
 if __name__ == "__main__":

@@ -26,11 +26,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import io
-import math
 import os
 import sys
-import tempfile
-import warnings
 from pathlib import Path
 from typing import NamedTuple, Optional
 
@@ -40,6 +37,9 @@ import numpy as np
 
 from stac_brax import compile_cache, run_io
 from stac_brax.cli import OneLineParser
+from stac_brax.cli import one_line as _one_line
+from stac_brax.video import (VIDEO_SUFFIXES, RenderUnavailable, VideoError, default_gl_backend, gif_stride,
+                             no_backend_message, open_renderer, render_frames, resolve_camera, write_video)
 from stac_brax.config import Config, ConfigError
 from stac_brax.eval_rollouts import (
     Trajectory,
@@ -49,18 +49,10 @@ from stac_brax.eval_rollouts import (
     summarize_episodes,
 )
 
-VIDEO_SUFFIXES = (".mp4", ".gif")
-# GIF stores frame durations in 1/100 s and most viewers stretch anything
-# under 20 ms to 100 ms, so a GIF keeps every k-th frame with k * dt >= 20 ms.
-GIF_MIN_FRAME_SECONDS = 0.02
 
 
 class EvaluateError(ValueError):
     """Bad input; its message is one line (exit code 2)."""
-
-
-class RenderUnavailable(RuntimeError):
-    """No OpenGL backend for MuJoCo's offscreen renderer works here (exit code 3)."""
 
 
 # -- loading a run ---------------------------------------------------------------
@@ -85,7 +77,7 @@ def load_run(run_dir: Path, episodes: Optional[int] = None, deterministic: bool 
         # library (e.g. osmesa without libosmesa6) or a bad name fails right there.
         if not os.environ.get("MUJOCO_GL"):
             raise
-        raise RenderUnavailable(_no_backend_message(err)) from None
+        raise RenderUnavailable(no_backend_message(err)) from None
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -269,106 +261,6 @@ def write_series_csv(series: dict, path: Path) -> None:
     run_io.atomic_write_text(path, text)
 
 
-# -- video -------------------------------------------------------------------------
-
-def default_camera(mj_model) -> str | int:
-    """Brax's locomotion models carry a body-tracking camera named "track";
-    others get MuJoCo's free camera (-1), which frames the whole model."""
-    import mujoco
-
-    return "track" if mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0 else -1
-
-
-def resolve_camera(mj_model, camera: Optional[str]) -> str | int:
-    """``camera``: a camera name, an index, or None for :func:`default_camera`."""
-    import mujoco
-
-    if camera is None:
-        return default_camera(mj_model)
-    if camera.lstrip("-").isdigit():
-        index = int(camera)
-        if not -1 <= index < mj_model.ncam:
-            raise EvaluateError(f"--camera {index}: the model has {mj_model.ncam} cameras (-1 is the free camera)")
-        return index
-    if mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
-        names = [mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(mj_model.ncam)]
-        raise EvaluateError(f"--camera '{camera}' is not in the model; cameras: {names or 'none'} (or -1)")
-    return camera
-
-
-def open_renderer(mj_model, width: int, height: int):
-    """A ``mujoco.Renderer``; RenderUnavailable (one line) where no OpenGL backend works."""
-    buffer = (mj_model.vis.global_.offwidth, mj_model.vis.global_.offheight)
-    if width > buffer[0] or height > buffer[1]:
-        raise EvaluateError(f"--width/--height {width}x{height} exceed the model's offscreen buffer "
-                            f"{buffer[0]}x{buffer[1]}")
-    import mujoco
-
-    try:
-        return mujoco.Renderer(mj_model, height=height, width=width)
-    except Exception as err:  # FatalError, ImportError, AttributeError, by backend
-        raise RenderUnavailable(_no_backend_message(err)) from None
-
-
-def _no_backend_message(err: BaseException) -> str:
-    backend = os.environ.get("MUJOCO_GL", "<unset>")
-    return (f"cannot render: no working OpenGL backend for MuJoCo (MUJOCO_GL={backend}: {_one_line(err)}); "
-            "without a display install Debian's libegl1 libegl-mesa0 libgl1-mesa-dri and use MUJOCO_GL=egl, "
-            "or libosmesa6 and MUJOCO_GL=osmesa")
-
-
-def render_frames(renderer, mj_model, qpos: np.ndarray, qvel: np.ndarray, camera: str | int = -1) -> np.ndarray:
-    """Replays physics states in the MuJoCo C model: (L, nq), (L, nv) -> (L, H, W, 3) uint8."""
-    import mujoco
-
-    data = mujoco.MjData(mj_model)
-    frames = np.empty((len(qpos), renderer.height, renderer.width, 3), np.uint8)
-    for i, (q, v) in enumerate(zip(qpos, qvel)):
-        data.qpos[:], data.qvel[:] = q, v
-        mujoco.mj_forward(mj_model, data)  # positions of bodies, sites and the tracking camera
-        renderer.update_scene(data, camera=camera)
-        renderer.render(out=frames[i])
-    return frames
-
-
-def gif_stride(dt: float) -> int:
-    return max(1, math.ceil(GIF_MIN_FRAME_SECONDS / dt - 1e-9))
-
-
-def write_video(path: Path, frames: np.ndarray, dt: float) -> None:
-    """(L, H, W, 3) uint8 frames, one per env step of ``dt`` seconds, to .mp4 or .gif.
-
-    MP4: H.264 at 1/dt fps (H and W must be even). GIF: every k-th frame
-    (:func:`gif_stride`), each shown k * dt. Written to a temporary name and
-    renamed, like every file of a run.
-    """
-    import imageio.v3 as iio
-
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in VIDEO_SUFFIXES:
-        raise EvaluateError(f"--video must end in {' or '.join(VIDEO_SUFFIXES)}, got '{path.name}'")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    try:
-        with warnings.catch_warnings():
-            # imageio starts ffmpeg by fork+exec; JAX warns about any fork, but
-            # the child runs no JAX code: it becomes ffmpeg at once.
-            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
-            if suffix == ".mp4":
-                # macro_block_size=2 keeps the exact size (imageio's default of 16 would resize).
-                iio.imwrite(tmp, frames, plugin="FFMPEG", fps=1.0 / dt, codec="libx264", macro_block_size=2)
-            else:
-                stride = gif_stride(dt)
-                # GIF durations are whole 1/100 s; Pillow truncates, so round here (0.04 s is 39.99... as float32).
-                duration_ms = 10 * max(1, round(100 * dt * stride))
-                iio.imwrite(tmp, frames[::stride], extension=".gif", duration=duration_ms, loop=0)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 # -- command line ------------------------------------------------------------------
 
 def _positive_int(text: str) -> int:
@@ -431,7 +323,7 @@ def main(argv=None) -> int:
     compile_cache.enable()
     try:
         return _run(args)
-    except EvaluateError as err:
+    except (EvaluateError, VideoError) as err:
         print(f"evaluate: error: {err}", file=sys.stderr)
         return 2
     except RenderUnavailable as err:
@@ -447,7 +339,7 @@ def _run(args) -> int:
     run_dir: Path = args.run_dir
     if args.video is not None:
         _check_video_path(args.video)
-        _default_gl_backend()
+        default_gl_backend()
     if run_dir.is_dir():
         try:
             run_io.probe_writable(run_dir, f"{run_dir} is not writable (eval.json goes there)")
@@ -513,19 +405,6 @@ def _check_video_path(path: Path) -> None:
         run_io.probe_writable(parent, f"--video {path}: {parent} is not a writable directory")
     except ConfigError as err:
         raise EvaluateError(str(err)) from None
-
-
-def _default_gl_backend() -> None:
-    """MuJoCo picks its OpenGL backend once, at import, from MUJOCO_GL; its own
-    default (GLFW) needs a display. EGL (Mesa's llvmpipe where there is no GPU)
-    renders without one, so it is the default here unless the user chose."""
-    if sys.platform.startswith("linux") and "mujoco" not in sys.modules:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-def _one_line(err: BaseException) -> str:
-    text = " ".join(str(err).split()) or type(err).__name__
-    return text if len(text) <= 300 else text[:297] + "..."
 
 
 if __name__ == "__main__":

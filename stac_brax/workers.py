@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-from stac_brax import provenance, run_io, sweep
+from stac_brax import provenance, run_io, run_state, sweep
 from stac_brax.config import Config, ConfigError, requested_workers
 
 PROGRESS_PREFIX = "@progress "  # a worker's stdout line: the prefix and a JSON object
@@ -111,7 +111,7 @@ def train(cfg: Config, run_dir: Path, progress: bool = True, resume: bool = Fals
     # On --resume, a worker whose runs all finished is not started again, and one stopped
     # before its first checkpoint starts its runs afresh.
     todo = [i for i in range(workers) if not (resume and _finished(cfg, run_dir, shares[i]))]
-    procs = [_start(run_dir, i, cores[i], resume and run_io.existing_resume_path(run_io.resume_path(run_dir, i)) is not None)
+    procs = [_start(run_dir, i, cores[i], resume and run_state.existing_resume_path(run_io.resume_path(run_dir, i)) is not None)
              for i in todo]
     try:
         diverged = _watch(cfg, procs, [shares[i] for i in todo], run_dir, progress, indices=todo)
@@ -130,15 +130,15 @@ def train(cfg: Config, run_dir: Path, progress: bool = True, resume: bool = Fals
 
 def _resumed_from(run_dir: Path, workers: int) -> int:
     """The transition the slowest worker's checkpoint holds (0 if one has none)."""
-    paths = [run_io.existing_resume_path(run_io.resume_path(run_dir, i)) for i in range(workers)]
+    paths = [run_state.existing_resume_path(run_io.resume_path(run_dir, i)) for i in range(workers)]
     if None in paths:
         return 0
-    return min(run_io.read_run_state(path)["progress"]["env_steps"] for path in paths)  # npz: header only
+    return min(run_state.read_run_state(path)["progress"]["env_steps"] for path in paths)  # npz: header only
 
 
 def is_worker_batch(run_dir: Path) -> bool:
     """Whether ``run_dir`` is a --workers batch (it has workers' resume files)."""
-    return run_io.has_worker_resume_files(run_dir)
+    return run_state.has_worker_resume_files(run_dir)
 
 
 def _finished(cfg: Config, run_dir: Path, share: list) -> bool:

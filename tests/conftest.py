@@ -87,9 +87,9 @@ def snapshot_checkpoint(env_steps: int, snapshot: Path):
     """Inside the block, copies the run directory to ``snapshot`` when its checkpoint at
     ``env_steps`` is written: what a kill just after that checkpoint leaves behind.
     Yields the list of the transition counts at which checkpoints were written."""
-    from stac_brax import run_io
+    from stac_brax import run_state
 
-    original = run_io.save_run_state
+    original = run_state.save_run_state
     saves = []
 
     def save_and_snapshot(path, loop_state, progress, **kwargs):
@@ -98,5 +98,5 @@ def snapshot_checkpoint(env_steps: int, snapshot: Path):
         if progress["env_steps"] == env_steps:
             shutil.copytree(Path(path).parent, snapshot)
 
-    with mock.patch.object(run_io, "save_run_state", save_and_snapshot):
+    with mock.patch.object(run_state, "save_run_state", save_and_snapshot):
         yield saves

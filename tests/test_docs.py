@@ -220,11 +220,11 @@ def check_train(argv):
 
 
 def check_evaluate(argv):
-    from stac_brax import evaluate
+    from stac_brax import evaluate, video
 
     args = evaluate.build_parser().parse_args(argv)
-    if args.video is not None and args.video.suffix.lower() not in evaluate.VIDEO_SUFFIXES:
-        raise AssertionError(f"--video {args.video}: must end in {evaluate.VIDEO_SUFFIXES}")
+    if args.video is not None and args.video.suffix.lower() not in video.VIDEO_SUFFIXES:
+        raise AssertionError(f"--video {args.video}: must end in {video.VIDEO_SUFFIXES}")
 
 
 def check_report(argv, monkeypatch):

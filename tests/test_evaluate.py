@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from stac_brax import evaluate
+from stac_brax import evaluate, video
 from stac_brax.eval_rollouts import make_evaluate
 from tests.conftest import TINY
 
@@ -210,10 +210,10 @@ def test_gif_keeps_frames_of_at_least_20ms(tmp_path):
     import imageio.v3 as iio
 
     frames = np.random.default_rng(0).integers(0, 255, (10, 16, 24, 3), dtype=np.uint8)
-    evaluate.write_video(tmp_path / "a.gif", frames, dt=0.04)  # 40 ms: every frame
+    video.write_video(tmp_path / "a.gif", frames, dt=0.04)  # 40 ms: every frame
     assert iio.imread(tmp_path / "a.gif", index=None).shape[:3] == (10, 16, 24)
     assert iio.immeta(tmp_path / "a.gif", index=0)["duration"] == 40
-    evaluate.write_video(tmp_path / "b.gif", frames, dt=0.008)  # hopper's 8 ms: every 3rd frame
+    video.write_video(tmp_path / "b.gif", frames, dt=0.008)  # hopper's 8 ms: every 3rd frame
     assert iio.imread(tmp_path / "b.gif", index=None).shape[0] == 4
     assert iio.immeta(tmp_path / "b.gif", index=0)["duration"] == 20
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "b.gif"]  # no temporary files left

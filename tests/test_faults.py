@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from stac_brax import cli, report, run_io, runner
+from stac_brax import cli, report, run_io, run_state, runner
 from stac_brax.config import ConfigError
 from stac_brax.replay_buffer import buffer_bytes
 from tests.conftest import TINY, without_timings
@@ -76,7 +76,7 @@ def test_a_failed_write_stops_in_one_line_and_resume_continues_exactly(
     assert f"the last intact checkpoint holds {intact} transitions ({out / run_io.RESUME_FILE})" in message
     assert message.endswith(f"{fix}, then continue with: python train.py --resume {out}")
     assert not list(out.glob(".*.tmp")), "a temporary file was left behind"
-    assert run_io.read_run_state(out / run_io.RESUME_FILE)["progress"]["env_steps"] == intact
+    assert run_state.read_run_state(out / run_io.RESUME_FILE)["progress"]["env_steps"] == intact
     written = [r["env_steps"] for r in run_io.read_metrics_csv(out / "metrics.csv")]
     assert written == [1000, 2000][:len(written)] and written  # the rows before the fault, whole
 

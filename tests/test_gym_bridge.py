@@ -12,7 +12,7 @@ import pytest
 from gymnasium import spaces
 
 from stac_brax.envs import gym_bridge
-from stac_brax import evaluate, run_io, runner
+from stac_brax import evaluate, run_io, run_state, runner
 from stac_brax.config import Config
 from stac_brax.eval_rollouts import make_evaluate
 from tests.conftest import snapshot_checkpoint, without_timings
@@ -215,7 +215,7 @@ def test_bipedal_walker_trains_end_to_end(tmp_path):
     snapshot = tmp_path / "at1000"
     with snapshot_checkpoint(1000, snapshot):
         runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
-    stored, _ = run_io.load_run_state(snapshot / run_io.RESUME_FILE, first.loop_state)
+    stored, _ = run_state.load_run_state(snapshot / run_io.RESUME_FILE, first.loop_state)
     copy = tmp_path / "at1000_again"
     shutil.copytree(snapshot, copy)
     resumed = runner.train(cfg, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
@@ -244,9 +244,9 @@ def test_mujoco_envs_resume_exactly_mid_episode(tmp_path, capsys):
     snapshot = tmp_path / "at1000"
     with snapshot_checkpoint(1000, snapshot):
         full = runner.train(cfg, out=str(tmp_path / "full"), progress=False, setup=setup, compiled=compiled)
-    stored = run_io.read_run_state(snapshot / run_io.RESUME_FILE)
+    stored = run_state.read_run_state(snapshot / run_io.RESUME_FILE)
     assert stored["progress"]["env_steps"] == 1000 and stored["host_envs"] is not None
-    steps = np.asarray(run_io.restore_run_state(stored, full.loop_state)[0].env_state.info["steps"])
+    steps = np.asarray(run_state.restore_run_state(stored, full.loop_state)[0].env_state.info["steps"])
     assert steps.max() > 0  # the checkpoint cut episodes mid-way: what the resume must continue
     resumed = runner.train(cfg, progress=False, setup=setup, compiled=compiled, resume=str(snapshot))
     assert [r["env_steps"] for r in resumed.rows] == [500, 1000, 1500]

@@ -86,6 +86,68 @@ def test_every_algorithm_lives_in_algos_on_the_shared_skeleton_and_the_drivers_n
         assert not graph[name] & ALGORITHM_MODULES, (name, graph[name] & ALGORITHM_MODULES)
 
 
+# The modules that run any agent: they reach an algorithm and its beta rules only through the
+# Agent interface (Agent.rule, Agent.summary_metrics, ...).
+GENERIC_MODULES = ("loop", "compiling", "runner", "run_setup", "workers", "python_loop", "eval_rollouts")
+RULE_MODULES = {"stac_brax.adaptive_beta", "stac_brax.bandit", "stac_brax.algos.beta_auto",
+                "stac_brax.algos.beta_bandit"}
+
+
+def _code_words(path: Path) -> set:
+    """The identifiers, attribute names, keyword names and string constants of a module's code,
+    docstrings left out: what its code, not its prose, names."""
+    tree = ast.parse(path.read_text())
+    docstrings = {id(node.body[0].value) for node in ast.walk(tree)
+                  if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+                  and node.body and isinstance(node.body[0], ast.Expr)
+                  and isinstance(node.body[0].value, ast.Constant)}
+    words = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name):
+            words.add(node.id)
+        elif isinstance(node, ast.Attribute):
+            words.add(node.attr)
+        elif isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.arg, ast.keyword, ast.alias)):
+            words.add(getattr(node, "name", None) or getattr(node, "arg", None) or "")
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+            words.add(node.value)
+    return words
+
+
+def test_the_loop_and_the_drivers_name_no_beta_rule():
+    graph = import_graph()
+    for name in GENERIC_MODULES:
+        module = f"stac_brax.{name}"
+        assert not graph[module] & RULE_MODULES, (module, graph[module] & RULE_MODULES)
+        named = {w for w in _code_words(ROOT / "stac_brax" / f"{name}.py")
+                 if "beta" in w.lower() or "bandit" in w.lower() or w == "stac"}
+        assert named == set(), (module, sorted(named))
+
+
+def test_the_beta_rules_are_registered_with_stac_and_config_alike():
+    from stac_brax import config
+    from stac_brax.algos import stac
+
+    assert tuple(stac.BETA_RULES) == config.BETA_RULES
+    assert set(config.BETA_RULE_OPTIONS) == set(config.BETA_RULES)
+
+
+def test_one_task_registry_owned_by_envs():
+    from stac_brax import config, envs
+    from stac_brax.envs import gym_v4, tasks
+
+    assert set(config.PRESETS) == set(tasks.TASKS)  # Table 5 has a row for every task, and no other
+    assert set(gym_v4.TASKS) == {t.name for t in tasks.TASKS.values() if not t.bridged}
+    assert set(envs.BRIDGED_TASKS) == {t.name for t in tasks.TASKS.values() if t.bridged}
+    # Reading the registry (and so the config) imports neither JAX nor MuJoCo.
+    import subprocess
+
+    code = ("import sys; import stac_brax.config; "
+            "print(sorted(m for m in ('jax', 'mujoco', 'brax') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
 def test_the_distribution_installs_one_top_level_name_and_the_console_script():
     if tomllib is None:
         return

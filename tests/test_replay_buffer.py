@@ -116,7 +116,7 @@ def test_resume_file_of_the_old_buffer_structure_loads(tmp_path):
     restores into today's buffer without them."""
     import flax.struct
 
-    from stac_brax import run_io
+    from stac_brax import run_io, run_state
 
     @flax.struct.dataclass
     class OldTransition:
@@ -135,8 +135,8 @@ def test_resume_file_of_the_old_buffer_structure_loads(tmp_path):
     new = replay_buffer.insert(replay_buffer.init(6, 3, 2), _batch(0, 4))
     old = OldBuffer(data=OldTransition(**{f: getattr(new.data, f) for f in OldTransition.__dataclass_fields__}),
                     ptr=new.ptr, size=new.size)
-    run_io.save_run_state(tmp_path / run_io.RESUME_FILE, old, {"env_steps": 4})
-    restored, progress = run_io.load_run_state(tmp_path / run_io.RESUME_FILE, replay_buffer.init(6, 3, 2))
+    run_state.save_run_state(tmp_path / run_io.RESUME_FILE, old, {"env_steps": 4})
+    restored, progress = run_state.load_run_state(tmp_path / run_io.RESUME_FILE, replay_buffer.init(6, 3, 2))
     assert progress == {"env_steps": 4} and restored.data.log_prob is None
     for a, b in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(new)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from stac_brax import provenance, run_io, runner
+from stac_brax import provenance, run_io, run_state, runner
 from stac_brax.config import ConfigError
 from tests.conftest import TINY, snapshot_checkpoint, without_timings
 from tests.test_cli import ROOT, run_cli
@@ -99,7 +99,7 @@ def test_kill_9_mid_run_leaves_loadable_files_and_resume_completes(tiny_setup, t
                                       if not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
                                       else jax.random.split(jax.random.key(0), x.shape[0]) if x.shape
                                       else jax.random.key(0), template)
-    state, progress = run_io.load_run_state(out / run_io.RESUME_FILE, template)
+    state, progress = run_state.load_run_state(out / run_io.RESUME_FILE, template)
     assert int(state.env_steps) == progress["env_steps"] >= 1000
 
     result = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(out), "--no_progress"],
@@ -117,7 +117,7 @@ def test_divergence_stops_with_one_line_and_keeps_last_good_checkpoint(tmp_path)
     assert result.returncode == 3, result.stderr[-2000:]
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "diverged:" in lines[0] and "before 600 transitions" in lines[0], lines
-    payload = run_io.read_run_state(out / run_io.RESUME_FILE)
+    payload = run_state.read_run_state(out / run_io.RESUME_FILE)
     assert payload["progress"]["env_steps"] == 400
     assert all(np.isfinite(np.asarray(x, dtype=np.float64)).all() for x in payload["leaves"]
                if np.asarray(x).dtype.kind == "f")
@@ -311,28 +311,28 @@ def test_resume_state_is_keyed_by_field_names(tmp_path):
 
     state = Old(params={"w": jnp.arange(6.0).reshape(2, 3)}, key=jax.random.key(3))
     path = tmp_path / run_io.RESUME_FILE
-    run_io.save_run_state(path, state, {"env_steps": 40})
-    restored, progress = run_io.load_run_state(path, state)
+    run_state.save_run_state(path, state, {"env_steps": 40})
+    restored, progress = run_state.load_run_state(path, state)
     np.testing.assert_array_equal(restored.params["w"], state.params["w"])
     assert progress == {"env_steps": 40}
     assert (jax.random.key_data(restored.key) == jax.random.key_data(state.key)).all()
 
     grown = New(params=state.params, key=state.key, beta=jnp.zeros(()))
     with pytest.raises(ConfigError, match=r"this run has field \.beta, which the checkpoint lacks"):
-        run_io.load_run_state(path, grown)
+        run_state.load_run_state(path, grown)
     renamed = Old(params={"v": state.params["w"]}, key=state.key)
     with pytest.raises(ConfigError, match=r"this run has field \.params\['v'\], which the checkpoint lacks"):
-        run_io.load_run_state(path, renamed)
+        run_state.load_run_state(path, renamed)
     reshaped = Old(params={"w": jnp.zeros((3, 2))}, key=state.key)
     with pytest.raises(ConfigError, match=r"field \.params\['w'\] has shape \(2, 3\) there, \(3, 2\) here"):
-        run_io.load_run_state(path, reshaped)
+        run_state.load_run_state(path, reshaped)
 
     # The numbered layout of earlier versions.
     leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(
         lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x, state))
     legacy = {"leaves": {str(i): np.asarray(x) for i, x in enumerate(leaves)}, "progress": {"env_steps": 40}}
     path.write_bytes(flax.serialization.msgpack_serialize(legacy))
-    restored, _ = run_io.load_run_state(path, state)
+    restored, _ = run_state.load_run_state(path, state)
     np.testing.assert_array_equal(restored.params["w"], state.params["w"])
 
 
@@ -340,25 +340,25 @@ def test_an_earlier_versions_msgpack_state_is_resumed_then_replaced_by_the_npz(t
     import flax.serialization
 
     state = {"buffer": np.arange(12.0, dtype=np.float32).reshape(4, 3), "ptr": np.int32(2)}
-    names, leaves = run_io._named_leaves(state)
+    names, leaves = run_state._named_leaves(state)
     legacy = tmp_path / "resume.msgpack"  # what batches trained before the npz format hold
     legacy.write_bytes(flax.serialization.msgpack_serialize(
         {"names": names, "leaves": dict(zip(names, leaves)), "progress": {"env_steps": 40, "diverged": {}}}))
     path = tmp_path / run_io.RESUME_FILE
-    assert run_io.existing_resume_path(path) == legacy
+    assert run_state.existing_resume_path(path) == legacy
     (tmp_path / "config.json").write_text("{}")
-    run_io.check_resumable(tmp_path, check_lock=False)  # no resume.npz, yet resumable
-    restored, progress = run_io.load_run_state(path, state)
+    run_state.check_resumable(tmp_path, check_lock=False)  # no resume.npz, yet resumable
+    restored, progress = run_state.load_run_state(path, state)
     np.testing.assert_array_equal(restored["buffer"], state["buffer"])
-    assert progress == {"env_steps": 40, "diverged": {}} and run_io.read_run_state(path)["progress"] == progress
+    assert progress == {"env_steps": 40, "diverged": {}} and run_state.read_run_state(path)["progress"] == progress
 
-    run_io.save_run_state(path, restored, {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": np.float64(1.5)})
-    assert not legacy.exists() and run_io.existing_resume_path(path) == path
+    run_state.save_run_state(path, restored, {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": np.float64(1.5)})
+    assert not legacy.exists() and run_state.existing_resume_path(path) == path
     with open(path, "rb") as f:
         assert f.read(4) == b"PK\x03\x04"  # a zip of .npy members, which np.load reads too
     assert sorted(np.load(path).files) == ["leaf0", "leaf1", "state.json"]
-    assert run_io.read_run_state(path)["progress"] == {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": 1.5}
-    restored, _ = run_io.load_run_state(path, state)
+    assert run_state.read_run_state(path)["progress"] == {"env_steps": 56, "diverged": {"seed1": "nan"}, "seconds": 1.5}
+    restored, _ = run_state.load_run_state(path, state)
     np.testing.assert_array_equal(restored["buffer"], state["buffer"])
     assert int(restored["ptr"]) == 2
 
@@ -375,11 +375,11 @@ state = {"obs": jnp.ones((100_000, 376)), "next_obs": jnp.ones((100_000, 376)), 
 state_mib = 2 * 100_000 * 376 * 4 / 2**20
 jax.block_until_ready(state)
 before = peak_mib()
-run_io.save_run_state(sys.argv[1], state, {"env_steps": 1})
+run_state.save_run_state(sys.argv[1], state, {"env_steps": 1})
 saved = peak_mib()
 del state
 template = {"obs": jnp.zeros((100_000, 376)), "next_obs": jnp.zeros((100_000, 376)), "key": jax.random.key(1)}
-restored, _ = run_io.restore_run_state(run_io.read_run_state(sys.argv[1]), template, release_template=True)
+restored, _ = run_state.restore_run_state(run_state.read_run_state(sys.argv[1]), template, release_template=True)
 jax.block_until_ready(restored)
 print(state_mib, saved - before, peak_mib() - before)
 """
