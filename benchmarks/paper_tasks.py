@@ -85,7 +85,7 @@ import numpy as np
 from benchmarks.pinned import launch_all, launch_overlapped, trainer_import_error, usable_cores
 # report, sweep and workers are imported here, not where used: the queue runs for days while the
 # code may change under it, and a module imported late can fail to match those imported early.
-from stac_brax import report, run_io, sweep, workers  # noqa: F401
+from stac_brax import report, run_io, run_state, sweep, workers  # noqa: F401
 from stac_brax.config import ConfigError
 from stac_brax.workers import final_returns
 
@@ -147,7 +147,7 @@ class Batch:
         or its resume if it left a resume state. The seed trains with the program and the random keys it
         has inside the batch (a ``--workers`` worker with one seed runs the same)."""
         d = seed_dir(directory, seed)
-        if run_io.existing_resume_path(d / run_io.RESUME_FILE):
+        if run_state.existing_resume_path(d / run_io.RESUME_FILE):
             return [sys.executable, ROOT / "train.py", "--resume", d, "--no_progress"]
         return [*self._training(), "--seed", str(seed), "--out", d, "--overwrite", "--no_progress"]
 
@@ -185,8 +185,8 @@ STUDIES = {"campaign": CAMPAIGN, "baselines": BASELINES, "beta": BETA_STUDY, "be
 
 def has_resume_state(directory: Path) -> bool:
     """Whether the batch left a resume state: one process's, or its ``--workers`` processes'."""
-    return bool(run_io.existing_resume_path(directory / run_io.RESUME_FILE)
-                or run_io.has_worker_resume_files(directory))
+    return bool(run_state.existing_resume_path(directory / run_io.RESUME_FILE)
+                or run_state.has_worker_resume_files(directory))
 
 
 def state(directory: Path) -> str:
@@ -226,7 +226,7 @@ def seed_state(directory: Path, seed: int, total_steps: Optional[int] = None) ->
         run_io.check_not_locked(d, "")
     except ConfigError:
         return "running"
-    return "resumable" if run_io.existing_resume_path(d / run_io.RESUME_FILE) else "todo"
+    return "resumable" if run_state.existing_resume_path(d / run_io.RESUME_FILE) else "todo"
 
 
 def per_seed_jobs(batch: Batch, out: Path, logs: Path) -> list:
