@@ -71,7 +71,10 @@ def load_run(run_dir: Path, episodes: Optional[int] = None, deterministic: bool 
     is the mean action with dropout off, else sampled actions with dropout on.
     """
     try:
-        from stac_brax import runner  # imports MuJoCo: after main() chose its GL backend
+        # MuJoCo picks its GL backend at import: after main() chose it, before anything else.
+        import mujoco  # noqa: F401
+
+        from stac_brax import runner
     except Exception as err:
         # MuJoCo sets up the backend named by MUJOCO_GL at import, and a missing
         # library (e.g. osmesa without libosmesa6) or a bad name fails right there.
