@@ -222,16 +222,18 @@ def restore_run_state(payload: dict, template, release_template: bool = False):
 
     def restore(i):
         t = template_leaves[i]
+        impl = jax.random.key_impl(t) if _is_key(t) else None
+        dtype = t.dtype
+        # Released before its stored value is read: the host copy then takes the place it frees.
+        if release_template and isinstance(t, jax.Array) and t.nbytes >= RELEASE_BYTES and not t.is_deleted():
+            t.delete()
         r = raw[i]
         if isinstance(raw, list):
             raw[i] = None
-        impl = jax.random.key_impl(t) if _is_key(t) else None
-        dtype = t.dtype
-        if release_template and isinstance(t, jax.Array) and t.nbytes >= RELEASE_BYTES and not t.is_deleted():
-            t.delete()
         if impl is not None:
             return jax.random.wrap_key_data(np.asarray(r), impl=impl)
-        return jax.numpy.asarray(r, dtype=dtype)
+        # Waited for, so that the host copy is freed before the next leaf is read.
+        return jax.block_until_ready(jax.numpy.asarray(r, dtype=dtype))
 
     state = jax.tree_util.tree_unflatten(treedef, [restore(i) for i in range(len(template_leaves))])
     return state, dict(payload["progress"])

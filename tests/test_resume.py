@@ -71,6 +71,7 @@ def test_a_resumed_segment_closes_the_previous_one_where_it_resumes_from(tmp_pat
     assert [s["last_transition"] for s in provenance.read(tmp_path)] == [55_440, 80_000, 60_000]
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_kill_9_mid_run_leaves_loadable_files_and_resume_completes(tiny_setup, tmp_path):
     cfg = TINY.__class__(**{**TINY.__dict__, "total_steps": 8000, "eval_every": 2000, "checkpoint_every": 1000})
     out = tmp_path / "killed"
@@ -159,6 +160,7 @@ def test_bad_resume_inputs_fail_in_one_line(case, message, run_copy, tmp_path):
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_overwrite_replaces_an_existing_run_directory(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
@@ -366,7 +368,7 @@ def test_an_earlier_versions_msgpack_state_is_resumed_then_replaced_by_the_npz(t
 MEMORY_PROBE = """
 import resource, sys
 import jax, jax.numpy as jnp
-from stac_brax import run_io
+from stac_brax import run_state
 
 def peak_mib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
