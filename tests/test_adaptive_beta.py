@@ -450,6 +450,7 @@ def auto_programs():
     return _compiled_programs(AUTO)
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_auto_beta_moves_within_bounds_is_logged_and_resumes_exactly(auto_programs, tmp_path):
     setup, compiled = auto_programs
     snapshot = tmp_path / "interrupted"

@@ -265,6 +265,7 @@ def random_return():
     return _random_policy_return(runner.prepare(TINY).env)
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 @pytest.mark.parametrize("algo", BASELINES)
 def test_baseline_learns_the_tiny_task(algo, random_return, tmp_path):
     """Each baseline ends the TINY run above 5x the random policy's return (4.7).

@@ -23,6 +23,7 @@ def bandit_programs():
     return compiled_programs(BANDIT)
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_the_bandit_sets_beta_after_every_episode_logs_it_and_resumes_exactly(bandit_programs, tmp_path):
     setup, compiled = bandit_programs
     snapshot = tmp_path / "interrupted"
@@ -69,6 +70,7 @@ def test_every_finished_episode_feeds_the_bandit_once(bandit_programs):
     assert total >= 16
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_a_vector_steps_episodes_update_the_bandit_one_by_one_in_env_order(bandit_programs):
     """bandit_on_episodes (the loop's call) equals TOP's per-episode update, episode by episode."""
     setup, _ = bandit_programs
@@ -90,6 +92,7 @@ def _data(key):
     return tuple(np.asarray(jax.random.key_data(key)).ravel().tolist())
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_the_bandit_draws_its_own_key_and_leaves_the_runs_other_draws_alone(bandit_programs):
     setup, _ = bandit_programs
     fixed = dataclasses.replace(setup.cfg, beta=0.5)
@@ -116,6 +119,7 @@ def test_the_bandit_draws_its_own_key_and_leaves_the_runs_other_draws_alone(band
     assert len(arms) > 1
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_seeds_batched_in_one_program_each_run_their_own_bandit(tmp_path):
     cfg = dataclasses.replace(BANDIT, seeds=2, total_steps=1000, eval_every=1000, checkpoint_every=None)
     batch = runner.train(cfg, out=str(tmp_path / "batch"), progress=False)

@@ -129,6 +129,7 @@ def test_a_stop_during_a_checkpoint_write_keeps_the_previous_one(stop, name, cod
     assert without_timings(resumed.rows) == without_timings(tiny_run.rows)
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_sigterm_mid_run_says_what_was_saved_and_the_resume_completes(tmp_path):
     cfg = TINY.__class__(**{**TINY.__dict__, "total_steps": 8000, "eval_every": 2000})
     out = tmp_path / "stopped"

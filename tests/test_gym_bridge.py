@@ -189,6 +189,7 @@ def test_vmap_over_seeds_needs_the_pure_callback():
         np.testing.assert_array_equal(batched.obs[seed], single["new_obs"])
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_bipedal_walker_trains_end_to_end(tmp_path):
     cfg = Config(env="BipedalWalker-v3", hidden=(32, 32), total_steps=1500, start_steps=500, num_envs=2,
                  eval_every=500, eval_episodes=2, episode_length=200, batch_size=64, chunk_steps=200,
@@ -232,6 +233,7 @@ def test_bipedal_walker_trains_end_to_end(tmp_path):
     assert int(resumed.loop_state.buffer.size) == 1500
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_mujoco_envs_resume_exactly_mid_episode(tmp_path, capsys):
     # A MuJoCo env's checkpoint carries its envs (their whole MjData, step counts and
     # seeds), so a resumed run is the uninterrupted run: every row and the buffer.

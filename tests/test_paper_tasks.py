@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from stac_brax import run_io
 from stac_brax.cli import build_parser
 
@@ -243,6 +245,7 @@ def _finished_seed(batch_dir, seed, total_steps=300_000):
                                            "train_seconds": 10.0 * (seed + 1), "eval_seconds": 2.0})
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 def test_per_seed_jobs_train_only_the_seeds_left_and_finish_the_batch(tmp_path, monkeypatch):
     batch = paper_tasks.CAMPAIGN[0]  # hopper STAC
     d = batch.run_dir(tmp_path / "runs")

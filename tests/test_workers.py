@@ -60,6 +60,7 @@ def _rows(path):
     return without_timings(run_io.read_metrics_csv(path))
 
 
+@pytest.mark.slow  # minutes of training on 2 cores: `pytest -m slow`
 @two_cores
 def test_killed_worker_stops_all_resume_finishes_and_each_seed_matches_its_single_run(
         tiny_run, tiny_setup, tiny_compiled, tmp_path):
