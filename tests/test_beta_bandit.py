@@ -55,6 +55,7 @@ def test_the_bandit_sets_beta_after_every_episode_logs_it_and_resumes_exactly(ba
     assert tmp_path / "report" / f"beta_{BANDIT.env}.png" in written
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_every_finished_episode_feeds_the_bandit_once(bandit_programs):
     """Warm-up episodes included, as in TOP, which feeds its bandit after every episode."""
     setup, compiled = bandit_programs

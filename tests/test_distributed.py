@@ -271,6 +271,7 @@ def _without_timings(rows):
     return [{k: v for k, v in r.items() if not k.endswith("_seconds")} for r in rows]
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_a_two_run_batch_is_split_over_two_devices(two_devices):
     out, _, batch_dir = two_devices
     assert out["devices"] == [2, 1]
@@ -286,6 +287,7 @@ def test_a_two_run_batch_is_split_over_two_devices(two_devices):
         assert (batch_dir / label / "metrics.csv").is_file() and (batch_dir / label / "checkpoint.msgpack").is_file()
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_the_sharded_batch_trains_as_the_unsharded_one(two_devices):
     out, _, _ = two_devices
     keys_equal, ints_equal, warmup_diff = out["warmup"]
@@ -306,6 +308,7 @@ def test_the_sharded_batch_trains_as_the_unsharded_one(two_devices):
     assert sharded[0] != sharded[1]  # the two seeds really differ
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_a_sharded_batch_resumes_to_the_uninterrupted_result(two_devices):
     out, _, _ = two_devices
     for resumed, full in zip(out["resumed_rows"], out["rows"][0]):
@@ -313,6 +316,7 @@ def test_a_sharded_batch_resumes_to_the_uninterrupted_result(two_devices):
         assert [r["env_steps"] for r in resumed][-1] == 1500
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_shard_envs_splits_one_runs_env_batch_and_keeps_the_rest_whole(two_devices):
     out, _, _ = two_devices
     sharded = out["env_sharded"]
@@ -321,6 +325,7 @@ def test_shard_envs_splits_one_runs_env_batch_and_keeps_the_rest_whole(two_devic
     assert sharded["rest_replicated"]  # buffer, networks, optimisers, key, counter: whole on each device
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_shard_envs_trains_as_the_unsharded_run(two_devices):
     out, _, _ = two_devices
     keys_equal, ints_equal, warmup_diff = out["env_sharded"]["warmup"]
@@ -349,6 +354,7 @@ def test_an_env_batch_the_devices_do_not_divide_uses_fewer_devices_and_says_so(c
     assert "--shard_envs: 3 envs over 2 devices: using 1 device (3 envs each)" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_a_run_count_the_devices_do_not_divide_falls_back_and_says_so(two_devices):
     out, stderr, _ = two_devices
     assert out["three_devices"] == 1
@@ -391,6 +397,7 @@ def test_two_processes_give_the_rows_of_one_process_with_two_devices(launched, h
         assert [r["env_steps"] for r in rows] == [600, 1000, 1500]
 
 
+@pytest.mark.slow  # needs the launched two-process batch: `pytest -m slow`
 def test_a_refusal_by_process_0_stops_every_process_alike(launched):
     tmp = launched["tmp"]
     assert launched["codes"]["refused"] == [2, 2], [_log(tmp, "refused", i)[-3000:] for i in range(2)]

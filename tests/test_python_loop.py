@@ -61,6 +61,7 @@ def _both_chunks(compiled, programs, cfg, ls):
     return fused, jax.device_get(fused_metrics), python, jax.device_get(python_metrics)
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_chunks_equal_the_fused_chunk(tiny_setup, tiny_compiled, programs):
     cfg = tiny_setup.cfg
     ls = programs.init(jax.random.key(3), tiny_setup.agent.hparams)
@@ -92,6 +93,7 @@ def test_chunks_equal_the_fused_chunk(tiny_setup, tiny_compiled, programs):
     assert set(timings.values()) == {0.0}
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_run_matches_the_fused_run_in_structure(python_run, tiny_run):
     fused_rows, python_rows = without_timings(tiny_run.rows), without_timings(python_run.rows)
     assert [list(r) for r in python_rows] == [list(r) for r in fused_rows]
@@ -103,6 +105,7 @@ def test_run_matches_the_fused_run_in_structure(python_run, tiny_run):
     assert python_run.rows[-1]["eval_return"] > 0
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_run_directory(python_run, tiny_run, tiny_setup):
     run_dir = python_run.run_dir
     for name in ("config.json", "metrics.csv", "summary.json", "checkpoint.msgpack", "learning_curve.png"):
@@ -125,6 +128,7 @@ def test_run_directory(python_run, tiny_run, tiny_setup):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_resume_continues_the_python_loop_exactly(python_run, tiny_setup, programs, tmp_path):
     """The one driver checkpoints the python loop too: a run stopped after its first
     evaluation and resumed writes the uninterrupted run's rows."""
@@ -144,6 +148,7 @@ def test_refuses_what_only_the_fused_loop_does(tmp_path):
     assert not (tmp_path / "b").exists()
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_benchmark_pieces(python_run, tiny_run, programs):
     spec = importlib.util.spec_from_file_location("wallclock", REPO / "benchmarks" / "wallclock.py")
     wallclock = importlib.util.module_from_spec(spec)

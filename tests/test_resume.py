@@ -110,6 +110,7 @@ def test_kill_9_mid_run_leaves_loadable_files_and_resume_completes(tiny_setup, t
     assert [r["env_steps"] for r in final] == [2000, 4000, 6000, 8000]
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_divergence_stops_with_one_line_and_keeps_last_good_checkpoint(tmp_path):
     # An absurd learning rate blows the critic up at the first updates (after 500 transitions).
     out = tmp_path / "diverged"

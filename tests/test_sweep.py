@@ -92,6 +92,7 @@ def test_a_batch_too_big_for_memory_is_refused_with_what_it_needs(monkeypatch):
 
 # -- the vmapped program ------------------------------------------------------------
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_each_run_of_a_batch_replays_the_single_run_with_its_seed_and_values(batch_setup, batch_compiled,
                                                                              tiny_setup, tiny_compiled):
     specs = sweep.runs(batch_setup.cfg)
@@ -133,6 +134,7 @@ def test_each_run_of_a_batch_replays_the_single_run_with_its_seed_and_values(bat
     assert abs(float(batched_metrics["critic_loss"][0]) - float(single_metrics["critic_loss"])) > 1e-4  # dropout 0
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_batch_directory_holds_one_ordinary_run_directory_per_run(batch_run):
     out = batch_run.run_dir
     assert json.loads((out / "config.json").read_text())["sweep"] == ["beta=0.5,1", "dropout=0,0.01"]
@@ -151,6 +153,7 @@ def test_batch_directory_holds_one_ordinary_run_directory_per_run(batch_run):
     assert len(batch_run.rows) == 4 and batch_run.rows[1][-1]["updates"] > 0
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_a_batch_resumes_to_the_uninterrupted_result(batch_setup, batch_compiled, batch_run, tmp_path):
     snapshot = tmp_path / "interrupted"
     with snapshot_checkpoint(2000, snapshot):
@@ -163,6 +166,7 @@ def test_a_batch_resumes_to_the_uninterrupted_result(batch_setup, batch_compiled
         1000, 2000, 3000]
 
 
+@pytest.mark.slow  # compiles its own programs for a minute on 2 cores: `pytest -m slow`
 def test_report_tables_and_figures_over_a_batch_and_a_single_run(batch_run, tiny_run, tmp_path):
     out = tmp_path / "report"
     written = report.write_report([batch_run.run_dir, tiny_run.run_dir], out)
