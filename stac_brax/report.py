@@ -217,28 +217,48 @@ def plot_batch(batch_dir: Path, path: Path) -> None:
         plot_cells(by_setting, "eval_return", path, f"{env}: eval return", "episode return")
 
 
-def plot_summary(cells: dict, path: Path) -> list:
-    """All tasks in one figure: each algorithm's final return (mean +- std over seeds) divided by
-    the paper's STAC mean on that task, with the paper's own figures (hollow) beside.
+def _paper_means(table: dict, env: str) -> dict:
+    """The paper's row of ``table`` for ``env``'s task: {column: mean} ({} for a task it lacks)."""
+    row = table.get(paper_results.task_id(env) or "", {})
+    return {column: value[0] if isinstance(value, tuple) else value for column, value in row.items()}
 
-    Tasks whose paper row has no STAC final return are left out. Returns the legend's labels,
-    one per series drawn (empty, and no file, when there is nothing to draw).
+
+def summary_panels(cells: dict) -> list:
+    """The summary figure's panels: ``(title, value of a run, [(env, the paper's means)])``, one for
+    the final return (Table 1) and one for the run average (Table 2), each with the tasks whose
+    paper table has a STAC figure; a panel without such a task is left out."""
+    panels = []
+    for title, table, value_of in (
+            ("final return", paper_results.FINAL_RETURN, lambda run: run.rows[-1]["eval_return"]),
+            ("run average", paper_results.AVERAGE_RETURN,
+             lambda run: float(np.mean([r["eval_return"] for r in run.rows])))):
+        tasks = [(env, _paper_means(table, env)) for env in sorted(cells) if "STAC" in _paper_means(table, env)]
+        if tasks:
+            panels.append((title, value_of, tasks))
+    return panels
+
+
+def plot_summary(cells: dict, path: Path) -> list:
+    """All tasks in one figure, two panels: each algorithm's final return (mean +- std over seeds)
+    divided by the paper's STAC final return on that task (Table 1), and its run average divided by
+    the paper's STAC run average (Table 2), with the paper's own figures (hollow) beside.
+
+    A panel leaves out the tasks whose paper table has no STAC figure (Table 1's BipedalWalker-v3
+    row does not read whole, so that task is in the run-average panel only). Returns the legend's
+    labels, one per series drawn (empty, and no file, when there is nothing to draw).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = []
-    for env in sorted(cells):
-        row = paper_results.FINAL_RETURN.get(paper_results.task_id(env) or "", {})
-        if "STAC" in row:
-            tasks.append((env, row))
-    if not tasks:
+    panels = summary_panels(cells)
+    if not panels:
         return []
-    columns = sorted({paper_results.paper_column(runs[0].config) for env, _ in tasks
+    columns = sorted({paper_results.paper_column(runs[0].config) for _, _, tasks in panels for env, _ in tasks
                       for runs in cells[env].values()} - {None})
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(tasks), 3.6))
+    most = max(len(tasks) for _, _, tasks in panels)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(1.6 + 1.4 * most, 3.3 * len(panels)), squeeze=False)
     width = 0.8 / max(1, len(columns))
     labels = []
 
@@ -248,25 +268,28 @@ def plot_summary(cells: dict, path: Path) -> list:
         labels.append(name)
         return name
 
-    for j, column in enumerate(columns):
-        color = f"C{j}"
-        for i, (env, row) in enumerate(tasks):
-            scale = abs(row["STAC"][0])
-            x = i - 0.4 + width * (j + 0.5)
-            ours = [runs for runs in cells[env].values() if paper_results.paper_column(runs[0].config) == column]
-            if ours:
-                finals = [r.rows[-1]["eval_return"] for r in ours[0]]
-                ax.errorbar(x, np.mean(finals) / scale, yerr=np.std(finals) / scale, fmt="o", color=color,
-                            label=label(column), capsize=3)
-            if column in row:
-                ax.plot(x + width / 4, row[column][0] / scale, "o", mfc="none", color=color,
-                        label=label(f"{column} (paper)"))
-    ax.axhline(1.0, color="grey", lw=0.8, ls=":")
-    ax.set_xticks(range(len(tasks)), [f"{env}\n({paper_results.task_id(env)})" for env, _ in tasks], fontsize=8)
-    ax.set_ylabel("final return / paper's STAC mean")
-    ax.set_title("Final return / the paper's STAC mean\nfilled: these runs (mean +- std); hollow: the paper",
-                 fontsize=9)
-    ax.legend(fontsize=7, ncol=2)
+    for ax, (title, value_of, tasks) in zip(axes[:, 0], panels):
+        for j, column in enumerate(columns):
+            color = f"C{j}"
+            for i, (env, row) in enumerate(tasks):
+                scale = abs(row["STAC"])
+                x = i - 0.4 + width * (j + 0.5)
+                ours = [runs for runs in cells[env].values() if paper_results.paper_column(runs[0].config) == column]
+                if ours:
+                    values = [value_of(r) for r in ours[0]]
+                    ax.errorbar(x, np.mean(values) / scale, yerr=np.std(values) / scale, fmt="o", color=color,
+                                label=label(column), capsize=3)
+                if column in row:
+                    ax.plot(x + width / 4, row[column] / scale, "o", mfc="none", color=color,
+                            label=label(f"{column} (paper)"))
+        ax.axhline(1.0, color="grey", lw=0.8, ls=":")
+        ax.set_xticks(range(len(tasks)), [f"{env}\n({paper_results.task_id(env)})" for env, _ in tasks], fontsize=8)
+        ax.set_xlim(-0.6, most - 0.4)
+        ax.set_ylabel(f"{title} / paper's STAC")
+        ax.set_title(f"{title.capitalize()} / the paper's STAC {title}", fontsize=9)
+    axes[0, 0].set_title(f"{axes[0, 0].get_title()}\nfilled: these runs (mean +- std); hollow: the paper", fontsize=9)
+    handles = [h for ax in axes[:, 0] for h in ax.get_legend_handles_labels()[0]]
+    axes[0, 0].legend(handles, [h.get_label() for h in handles], fontsize=7, ncol=2)  # every panel's series
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

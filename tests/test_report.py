@@ -134,6 +134,20 @@ def test_the_summary_labels_an_algorithm_whose_first_task_lacks_it(tmp_path):
     assert report.plot_summary({}, tmp_path / "none.png") == []
 
 
+def test_the_summary_has_a_run_average_panel_for_the_task_table_1_lacks(tmp_path):
+    # Table 1's BipedalWalker-v3 row does not read whole: that task is in the run-average panel only.
+    runs = [make_run(tmp_path / "bw-stac", (1, 3), env="BipedalWalker-v3", algo="stac"),
+            make_run(tmp_path / "hopper-stac", (1, 2), env="hopper", algo="stac")]
+    cells = report.group_runs(report.find_runs(runs))
+    panels = {title: [env for env, _ in tasks] for title, _, tasks in report.summary_panels(cells)}
+    assert panels == {"final return": ["hopper"], "run average": ["BipedalWalker-v3", "hopper"]}
+    title, value_of, tasks = report.summary_panels(cells)[1]
+    assert dict(tasks)["BipedalWalker-v3"]["STAC"] == 229.16 and dict(tasks)["hopper"]["SAC"] == 1029.88
+    assert value_of(cells["hopper"]["STAC"][0]) == pytest.approx(1.5)  # the mean of its rows' returns
+    assert report.plot_summary(cells, tmp_path / "summary.png") == ["STAC", "STAC (paper)"]
+    assert report.summary_panels({}) == []
+
+
 def test_runs_spread_over_workers_are_not_a_setting_of_their_own(tmp_path):
     runs = [make_run(tmp_path / "one", (1, 2), env="hopper", algo="stac", beta=0.5, workers="1"),
             make_run(tmp_path / "two", (1, 2), env="hopper", algo="stac", beta=0.5, workers="2"),
