@@ -48,7 +48,8 @@ class RuleStep(NamedTuple):
 
 class HparamRule(NamedTuple):
     """A rule that moves one of the agent's traced hyperparameters as training goes
-    (STAC's ``--beta auto`` and ``--beta bandit``, :mod:`stac_brax.algos.beta_rules`).
+    (STAC's ``--beta auto`` and ``--beta bandit``: :mod:`stac_brax.algos.beta_auto`,
+    :mod:`stac_brax.algos.beta_bandit`).
 
     The agent that uses one declares it (``Agent.rule``); the loop carries its state in
     ``LoopState.rule_state``, calls ``step`` after every vector step and logs ``metrics``

@@ -132,15 +132,25 @@ def paper_figures(cells: dict, table: dict) -> dict:
     return dict(out)
 
 
+def final_return(run) -> float:
+    """A run's last evaluation return (Table 1's figure)."""
+    return run.rows[-1]["eval_return"]
+
+
+def run_average(run) -> float:
+    """A run's evaluation returns averaged over the run (Table 2's figure)."""
+    return float(np.mean([row["eval_return"] for row in run.rows]))
+
+
 def tables(cells: dict, paper: bool = False) -> dict:
     """{"final": {env: {setting: Figure}}, "average": ...} over each cell's seeds.
 
     ``paper``: add the paper's own Table 1 / Table 2 figures beside each algorithm.
     """
-    final = {env: {label: _mean_std([r.rows[-1]["eval_return"] for r in runs]) for label, runs in by_setting.items()}
+    final = {env: {label: _mean_std([final_return(r) for r in runs]) for label, runs in by_setting.items()}
              for env, by_setting in cells.items()}
-    average = {env: {label: _mean_std([np.mean([row["eval_return"] for row in r.rows]) for r in runs])
-                     for label, runs in by_setting.items()} for env, by_setting in cells.items()}
+    average = {env: {label: _mean_std([run_average(r) for r in runs]) for label, runs in by_setting.items()}
+               for env, by_setting in cells.items()}
     if paper:
         for ours, theirs in ((final, paper_results.FINAL_RETURN), (average, paper_results.AVERAGE_RETURN)):
             for env, figures in paper_figures(cells, theirs).items():
@@ -228,11 +238,10 @@ def summary_panels(cells: dict) -> list:
     the final return (Table 1) and one for the run average (Table 2), each with the tasks whose
     paper table has a STAC figure; a panel without such a task is left out."""
     panels = []
-    for title, table, value_of in (
-            ("final return", paper_results.FINAL_RETURN, lambda run: run.rows[-1]["eval_return"]),
-            ("run average", paper_results.AVERAGE_RETURN,
-             lambda run: float(np.mean([r["eval_return"] for r in run.rows])))):
-        tasks = [(env, _paper_means(table, env)) for env in sorted(cells) if "STAC" in _paper_means(table, env)]
+    for title, table, value_of in (("final return", paper_results.FINAL_RETURN, final_return),
+                                   ("run average", paper_results.AVERAGE_RETURN, run_average)):
+        rows = {env: _paper_means(table, env) for env in sorted(cells)}
+        tasks = [(env, row) for env, row in rows.items() if "STAC" in row]
         if tasks:
             panels.append((title, value_of, tasks))
     return panels
@@ -326,7 +335,7 @@ def plot_efficiency(cells: dict, costs: dict, path: Path) -> list:
         for runs in cells[env].values():
             column = paper_results.paper_column(runs[0].config)
             if column in costs:
-                finals = [r.rows[-1]["eval_return"] for r in runs]
+                finals = [final_return(r) for r in runs]
                 points.append((column, costs[column], float(np.mean(finals)), float(np.std(finals)), len(runs)))
         if points:
             panels.append((env, sorted(points)))
