@@ -12,6 +12,11 @@ differ only in seed are the seeds of one cell.
 Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
   table1_final_return.{md,csv}   final eval return, mean +- std over seeds
   table2_mean_return.{md,csv}    eval return averaged over the whole run, mean +- std over seeds
+  table3_value_error.{md,csv}    value error averaged over the evaluations past half of each run's budget
+                                 (Figure 6 as one number: > 0 overestimates), mean +- std over seeds
+  differences.{md,csv}           each setting against its env's STAC at Table 5's beta and dropout:
+                                 the differences of the Table 1-2 means, the standard error of each
+                                 difference and the difference in those standard errors
   returns_<env>.png              eval return against transitions, mean with shaded std over seeds
                                  (<env> with ':' and other characters unsafe in file names as '_':
                                  gym:Humanoid-v4 -> gym_Humanoid-v4)
@@ -142,20 +147,113 @@ def run_average(run) -> float:
     return float(np.mean([row["eval_return"] for row in run.rows]))
 
 
-def tables(cells: dict, paper: bool = False) -> dict:
-    """{"final": {env: {setting: Figure}}, "average": ...} over each cell's seeds.
+def value_error_second_half(run) -> Optional[float]:
+    """A run's value error (critic mu minus realised soft return) averaged over its evaluations past
+    half of its budget (``total_steps``); None while it has none there."""
+    half = run.config["total_steps"] / 2
+    late = [row["value_error"] for row in run.rows if row["env_steps"] > half]
+    return float(np.mean(late)) if late else None
 
-    ``paper``: add the paper's own Table 1 / Table 2 figures beside each algorithm.
+
+def tables(cells: dict, paper: bool = False) -> dict:
+    """{"final": {env: {setting: Figure}}, "average": ..., "value_error": ...} over each cell's seeds.
+
+    ``paper``: add the paper's own Table 1 / Table 2 figures beside each algorithm (the paper
+    gives no value-error figures). A run not yet past half its budget is left out of
+    "value_error", and a cell with no such run too.
     """
     final = {env: {label: _mean_std([final_return(r) for r in runs]) for label, runs in by_setting.items()}
              for env, by_setting in cells.items()}
     average = {env: {label: _mean_std([run_average(r) for r in runs]) for label, runs in by_setting.items()}
                for env, by_setting in cells.items()}
+    value_error = {}
+    for env, by_setting in cells.items():
+        for label, runs in by_setting.items():
+            late = [v for v in map(value_error_second_half, runs) if v is not None]
+            if late:
+                value_error.setdefault(env, {})[label] = _mean_std(late)
     if paper:
         for ours, theirs in ((final, paper_results.FINAL_RETURN), (average, paper_results.AVERAGE_RETURN)):
             for env, figures in paper_figures(cells, theirs).items():
                 ours[env].update(figures)
-    return {"final": final, "average": average}
+    return {"final": final, "average": average, "value_error": value_error}
+
+
+def reference_setting(env: str, by_setting: dict) -> Optional[str]:
+    """The label of ``env``'s STAC setting at Table 5's beta and dropout, the one the paper's
+    STAC column reports; None where the runs have none, or more than one (a sweep over
+    another field)."""
+    preset = config_lib.Config(env=env).preset
+    if preset is None:
+        return None
+    matching = [label for label, runs in by_setting.items()
+                if runs[0].config["algo"] == "stac" and runs[0].config["beta"] == preset.beta
+                and runs[0].config["dropout"] == preset.dropout]
+    return matching[0] if len(matching) == 1 else None
+
+
+class Difference(NamedTuple):
+    """A setting's mean minus its reference's, and the standard error of that difference."""
+
+    against: str
+    difference: float
+    standard_error: float
+
+    @property
+    def gap(self) -> float:
+        """The difference in standard errors of the difference (inf where both spreads are 0)."""
+        if self.standard_error == 0:
+            return 0.0 if self.difference == 0 else float(np.copysign(np.inf, self.difference))
+        return self.difference / self.standard_error
+
+
+def differences(cells: dict, both: dict) -> dict:
+    """{"final"/"average": {env: {setting: Difference}}}: each of our settings against its env's
+    :func:`reference_setting`, for Tables 1 and 2.
+
+    The standard error of a difference of two means over n_a and n_b seeds is
+    sqrt(std_a^2 / n_a + std_b^2 / n_b), with the tables' std over seeds (numpy's, ddof 0).
+    Envs without a reference are left out.
+    """
+    out = {"final": {}, "average": {}}
+    for env, by_setting in cells.items():
+        reference = reference_setting(env, by_setting)
+        if reference is None:
+            continue
+        for key in out:
+            ref = both[key][env][reference]
+            for label in by_setting:
+                if label != reference:
+                    ours = both[key][env][label]
+                    error = float(np.sqrt(ours.std ** 2 / ours.n + ref.std ** 2 / ref.n))
+                    out[key].setdefault(env, {})[label] = Difference(reference, ours.mean - ref.mean, error)
+    return out
+
+
+def differences_markdown(diffs: dict) -> str:
+    lines = ["**Against each env's STAC at Table 5's beta and dropout** (difference of the means over "
+             "seeds; SE: the standard error of that difference; gap: the difference in SEs)", "",
+             "| env | setting | against | final return | SE | gap | run average | SE | gap |",
+             "|---" * 9 + "|"]
+    for env, row in sorted(diffs["final"].items()):
+        for label, final in sorted(row.items()):
+            average = diffs["average"][env][label]
+            lines.append(f"| {env} | {label} | {final.against} | {final.difference:+.1f} | {final.standard_error:.1f} "
+                         f"| {final.gap:+.2f} | {average.difference:+.1f} | {average.standard_error:.1f} "
+                         f"| {average.gap:+.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def differences_csv(diffs: dict) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["env", "setting", "against", "table", "difference", "standard_error", "gap"])
+    for key in ("final", "average"):
+        for env, row in sorted(diffs[key].items()):
+            for label, diff in sorted(row.items()):
+                writer.writerow([env, label, diff.against, key, f"{diff.difference:.4f}",
+                                 f"{diff.standard_error:.4f}", f"{diff.gap:.4f}"])
+    return buf.getvalue()
 
 
 def _cell_text(figure: Figure) -> str:
@@ -357,6 +455,13 @@ def plot_efficiency(cells: dict, costs: dict, path: Path) -> list:
     return [env for env, _ in panels]
 
 
+# (key of :func:`tables`, file stem, title) of each table the report writes.
+TABLES = (("final", "table1_final_return", "Table 1: final eval return"),
+          ("average", "table2_mean_return", "Table 2: eval return averaged over the run"),
+          ("value_error", "table3_value_error",
+           "Table 3: value error (mu - realised soft return), mean over the second half of the budget"))
+
+
 def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = None) -> list:
     """Writes the tables and figures of the runs under ``paths`` to ``out``; returns the files.
 
@@ -368,11 +473,14 @@ def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = N
     out.mkdir(parents=True, exist_ok=True)
     both = tables(cells, paper)
     written = []
-    for key, stem, title in (("final", "table1_final_return", "Table 1: final eval return"),
-                             ("average", "table2_mean_return", "Table 2: eval return averaged over the run")):
-        for suffix, text in ((".md", table_markdown(both[key], title)), (".csv", table_csv(both[key]))):
-            run_io.atomic_write_text(out / f"{stem}{suffix}", text)
-            written.append(out / f"{stem}{suffix}")
+    diffs = differences(cells, both)
+    outputs = [(f"{stem}{suffix}", text) for key, stem, title in TABLES
+               for suffix, text in ((".md", table_markdown(both[key], title)), (".csv", table_csv(both[key])))]
+    if diffs["final"]:
+        outputs += [("differences.md", differences_markdown(diffs)), ("differences.csv", differences_csv(diffs))]
+    for name, text in outputs:
+        run_io.atomic_write_text(out / name, text)
+        written.append(out / name)
     for env, by_setting in cells.items():
         for metric, stem, ylabel in (("eval_return", "returns", "episode return"),
                                      ("value_error", "value_error", "value error (mu - realised soft return)")):

@@ -11,9 +11,10 @@ from stac_brax.config import Config
 
 
 def make_run(path, returns, **config):
-    """A run directory as train.py leaves it: config.json, and a metrics.csv with one row per eval."""
+    """A run directory as train.py leaves it: config.json (resolved from the preset), and a metrics.csv
+    with one row per eval."""
     path.mkdir(parents=True)
-    run_io.write_json(path / "config.json", Config(**config).to_dict())
+    run_io.write_json(path / "config.json", Config(**config).resolved().to_dict())
     rows = [{"env_steps": 1000 * (i + 1), "eval_return": float(r), "value_error": 0.5 * i}
             for i, r in enumerate(returns)]
     run_io.write_metrics_csv(path / "metrics.csv", rows)
@@ -177,3 +178,46 @@ def test_the_efficiency_figure_sets_final_return_against_cost_per_update(runs, t
     (tmp_path / "bad.csv").write_text("algo,ms\nSTAC,1\n")
     assert report.main([str(runs), "--out", str(tmp_path / "r"), "--cost", str(tmp_path / "bad.csv")]) == 2
     assert "not a cost table" in capsys.readouterr().err
+
+
+def test_value_error_table_averages_the_second_half_of_each_runs_budget(tmp_path):
+    # value_error 0.5 * i at 1000 * (i + 1) transitions: past 2000 of a 4000 budget, rows 2 and 3.
+    runs = [make_run(tmp_path / f"s{seed}", (1, 2, 3, 4), env="hopper", algo="stac", seed=seed, total_steps=4000)
+            for seed in (0, 1)]
+    short = make_run(tmp_path / "short", (1,), env="hopper", algo="sac", total_steps=4000)  # not past half yet
+    cells = report.group_runs(report.find_runs(runs + [short]))
+    assert report.value_error_second_half(cells["hopper"]["STAC"][0]) == pytest.approx(1.25)
+    table = report.tables(cells)["value_error"]
+    assert table == {"hopper": {"STAC": report.Figure(1.25, 0.0, 2)}}
+    written = {p.name for p in report.write_report(runs + [short], tmp_path / "report")}
+    assert {"table3_value_error.md", "table3_value_error.csv"} <= written
+    assert "| env | STAC |" in (tmp_path / "report" / "table3_value_error.md").read_text()  # SAC: none yet
+    assert "| hopper | 1.2 +- 0.0 (n=2) |" in (tmp_path / "report" / "table3_value_error.md").read_text()
+
+
+def test_differences_are_against_table_5s_stac_in_standard_errors_of_the_difference(tmp_path):
+    # hopper's Table 5 STAC: beta 0.5, dropout 0.005. Final returns 10, 30 against 20, 60.
+    paths = [make_run(tmp_path / f"tuned{seed}", (0, r), env="hopper", algo="stac", seed=seed, beta=0.5)
+             for seed, r in enumerate((10, 30))]
+    paths += [make_run(tmp_path / f"auto{seed}", (0, r), env="hopper", algo="stac", seed=seed, beta="auto")
+              for seed, r in enumerate((20, 60))]
+    paths += [make_run(tmp_path / "sac", (0, 5), env="hopper", algo="sac")]
+    cells = report.group_runs(report.find_runs(paths))
+    assert report.reference_setting("hopper", cells["hopper"]) == "STAC beta=0.5"
+    diffs = report.differences(cells, report.tables(cells))
+    auto = diffs["final"]["hopper"]["STAC beta=auto"]
+    error = np.sqrt(np.std([20, 60]) ** 2 / 2 + np.std([10, 30]) ** 2 / 2)
+    assert auto.against == "STAC beta=0.5"
+    assert auto.difference == pytest.approx(20) and auto.standard_error == pytest.approx(error)
+    assert auto.gap == pytest.approx(20 / error)
+    assert diffs["average"]["hopper"]["STAC beta=auto"].difference == pytest.approx(10)
+    assert set(diffs["final"]["hopper"]) == {"STAC beta=auto", "SAC"}
+    assert report.Difference("x", 0.0, 0.0).gap == 0.0 and report.Difference("x", -1.0, 0.0).gap == -np.inf
+    text = report.differences_markdown(diffs)
+    assert f"| hopper | STAC beta=auto | STAC beta=0.5 | +20.0 | {error:.1f} | {20 / error:+.2f} |" in text
+    # no Table 5 STAC among the runs (another beta only), or not one of the paper's tasks: no differences
+    other = [make_run(tmp_path / "b1", (1, 2), env="hopper", algo="stac", beta=1.0),
+             make_run(tmp_path / "p", (1, 2), env="inverted_pendulum", algo="stac")]
+    cells = report.group_runs(report.find_runs(other))
+    assert report.differences(cells, report.tables(cells)) == {"final": {}, "average": {}}
+    assert "differences.md" not in {p.name for p in report.write_report(other, tmp_path / "none")}

@@ -293,8 +293,9 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
     commands = list(report_commands())
     assert [out for _, out, _ in commands] == ["results/report", "results/report_beta"]
     for paths, out, paper in commands:
-        figures = report.tables(report.group_runs(report.find_runs(paths)), paper=paper)
-        for key, stem in (("final", "table1_final_return"), ("average", "table2_mean_return")):
+        cells = report.group_runs(report.find_runs(paths))
+        figures = report.tables(cells, paper=paper)
+        for key, stem, title in report.TABLES:
             with open(Path(out) / f"{stem}.csv") as f:
                 committed = {(row["env"], row["setting"]): row for row in csv.DictReader(f)}
             recomputed = {(env, label): figure for env, row in figures[key].items() for label, figure in row.items()}
@@ -302,9 +303,11 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
             for cell, figure in recomputed.items():
                 assert close(committed[cell]["mean"], figure.mean), (out, stem, cell)
                 assert committed[cell]["std"] == "" if figure.std is None else close(committed[cell]["std"], figure.std)
-            assert (Path(out) / f"{stem}.md").read_text() == report.table_markdown(
-                figures[key], "Table 1: final eval return" if key == "final" else
-                "Table 2: eval return averaged over the run")
+            assert (Path(out) / f"{stem}.md").read_text() == report.table_markdown(figures[key], title)
+        diffs = report.differences(cells, figures)
+        assert diffs["final"], out  # every report sets its settings beside Table 5's STAC
+        assert (Path(out) / "differences.md").read_text() == report.differences_markdown(diffs), out
+        assert (Path(out) / "differences.csv").read_text().splitlines() == report.differences_csv(diffs).splitlines()
         assert (Path(out) / "provenance.txt").read_text() == report.provenance_text(paths) + "\n", out
 
 
