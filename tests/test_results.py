@@ -27,6 +27,7 @@ What is checked:
 from __future__ import annotations
 
 import csv
+from collections import defaultdict
 import re
 import shlex
 from functools import lru_cache
@@ -309,6 +310,25 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
         assert (Path(out) / "differences.md").read_text() == report.differences_markdown(diffs), out
         assert (Path(out) / "differences.csv").read_text().splitlines() == report.differences_csv(diffs).splitlines()
         assert (Path(out) / "provenance.txt").read_text() == report.provenance_text(paths) + "\n", out
+
+
+def test_the_value_error_and_difference_statements_are_the_reports():
+    # results/README.md: SAC's value error above STAC's on every task, above zero on six, STAC's below
+    # zero on six (all but walker2d and halfcheetah); STAC's run average ahead by more than 2 SE on six.
+    def read(name):
+        with open(RESULTS / "report" / name) as f:
+            return list(csv.DictReader(f))
+
+    error = defaultdict(dict)
+    for row in read("table3_value_error.csv"):
+        error[row["env"]][row["setting"]] = float(row["mean"])
+    assert all(e["SAC"] > e["STAC"] for e in error.values()) and len(error) == 8
+    assert sum(e["SAC"] > 0 for e in error.values()) == 6
+    assert {env for env, e in error.items() if e["STAC"] > 0} == {"walker2d", "halfcheetah"}
+    assert sorted(error, key=lambda env: error[env]["SAC"])[-3:] == ["halfcheetah", "walker2d",
+                                                                    "gym:InvertedDoublePendulum-v4"]
+    gaps = [float(row["gap"]) for row in read("differences.csv") if row["table"] == "average"]
+    assert len(gaps) == 8 and sum(gap < -2 for gap in gaps) == 6
 
 
 @pytest.mark.parametrize("key", sorted(k for k in batches() if k.startswith("runs/")))
