@@ -12,8 +12,10 @@ differ only in seed are the seeds of one cell.
 Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
   table1_final_return.{md,csv}   final eval return, mean +- std over seeds
   table2_mean_return.{md,csv}    eval return averaged over the whole run, mean +- std over seeds
-  table3_value_error.{md,csv}    value error averaged over the evaluations past half of each run's budget
-                                 (Figure 6 as one number: > 0 overestimates), mean +- std over seeds
+  value_error_second_half.{md,csv}  value error averaged over the evaluations past half of each run's
+                                 budget (Figure 6 as one number: > 0 overestimates), mean +- std over seeds
+  beta_second_half.{md,csv}      beta the same way, for the settings that log it (--beta bandit: the beta
+                                 its arm probabilities expect): where a beta rule settles
   differences.{md,csv}           each setting against its env's STAC at Table 5's beta and dropout:
                                  the differences of the Table 1-2 means, the standard error of each
                                  difference and the difference in those standard errors
@@ -147,36 +149,48 @@ def run_average(run) -> float:
     return float(np.mean([row["eval_return"] for row in run.rows]))
 
 
-def value_error_second_half(run) -> Optional[float]:
-    """A run's value error (critic mu minus realised soft return) averaged over its evaluations past
-    half of its budget (``total_steps``); None while it has none there."""
+def second_half_mean(run, column: str) -> Optional[float]:
+    """A run's ``column`` of metrics.csv averaged over its evaluations past half of its budget
+    (``total_steps``); None while it has none there."""
     half = run.config["total_steps"] / 2
-    late = [row["value_error"] for row in run.rows if row["env_steps"] > half]
+    late = [row[column] for row in run.rows if row["env_steps"] > half]
     return float(np.mean(late)) if late else None
 
 
-def tables(cells: dict, paper: bool = False) -> dict:
-    """{"final": {env: {setting: Figure}}, "average": ..., "value_error": ...} over each cell's seeds.
+def beta_column(runs: list) -> Optional[str]:
+    """The metrics.csv column that traces a setting's beta: ``beta_expected`` for --beta bandit
+    (its beta jumps between arms; the beta its arm probabilities expect is the trend), ``beta``
+    for --beta auto and TOP-SAC, None where its runs do not all log one."""
+    for column in ("beta_expected", "beta"):
+        if all(run.rows and column in run.rows[0] for run in runs):
+            return column
+    return None
 
-    ``paper``: add the paper's own Table 1 / Table 2 figures beside each algorithm (the paper
-    gives no value-error figures). A run not yet past half its budget is left out of
-    "value_error", and a cell with no such run too.
+
+def tables(cells: dict, paper: bool = False) -> dict:
+    """{"final": {env: {setting: Figure}}, "average", "value_error", "beta": ...} over each cell's seeds.
+
+    "value_error" and "beta" are :func:`second_half_mean` of the value error and of the
+    :func:`beta_column`; a run not yet past half its budget is left out of them, and a cell
+    with no such run (or, for "beta", no beta) too. ``paper``: add the paper's own Table 1 /
+    Table 2 figures beside each algorithm (the paper gives no value-error or beta figures).
     """
     final = {env: {label: _mean_std([final_return(r) for r in runs]) for label, runs in by_setting.items()}
              for env, by_setting in cells.items()}
     average = {env: {label: _mean_std([run_average(r) for r in runs]) for label, runs in by_setting.items()}
                for env, by_setting in cells.items()}
-    value_error = {}
+    late = {"value_error": {}, "beta": {}}
     for env, by_setting in cells.items():
         for label, runs in by_setting.items():
-            late = [v for v in map(value_error_second_half, runs) if v is not None]
-            if late:
-                value_error.setdefault(env, {})[label] = _mean_std(late)
+            for key, column in (("value_error", "value_error"), ("beta", beta_column(runs))):
+                values = [v for v in (second_half_mean(r, column) for r in runs) if v is not None] if column else []
+                if values:
+                    late[key].setdefault(env, {})[label] = _mean_std(values)
     if paper:
         for ours, theirs in ((final, paper_results.FINAL_RETURN), (average, paper_results.AVERAGE_RETURN)):
             for env, figures in paper_figures(cells, theirs).items():
                 ours[env].update(figures)
-    return {"final": final, "average": average, "value_error": value_error}
+    return {"final": final, "average": average, **late}
 
 
 def reference_setting(env: str, by_setting: dict) -> Optional[str]:
@@ -256,21 +270,22 @@ def differences_csv(diffs: dict) -> str:
     return buf.getvalue()
 
 
-def _cell_text(figure: Figure) -> str:
-    # The paper's figures are printed as it prints them, ours to one decimal.
-    number = "{:g}" if figure.from_paper else "{:.1f}"
+def _cell_text(figure: Figure, decimals: int = 1) -> str:
+    # The paper's figures are printed as it prints them, ours to ``decimals``.
+    number = "{:g}" if figure.from_paper else f"{{:.{decimals}f}}"
     text = number.format(figure.mean)
     if figure.std is not None:
         text += " +- " + number.format(figure.std)
     return f"{text} (n={figure.n})"
 
 
-def table_markdown(table: dict, title: str) -> str:
+def table_markdown(table: dict, title: str, decimals: int = 1) -> str:
+    """``table`` ({env: {setting: Figure}}) as Markdown, a row per env, our figures to ``decimals``."""
     columns = sorted({label for row in table.values() for label in row})
     lines = [f"**{title}** (mean +- std over seeds; n = seeds)", "",
              "| env | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
     for env, row in sorted(table.items()):
-        cells = [_cell_text(row[c]) if c in row else "" for c in columns]
+        cells = [_cell_text(row[c], decimals) if c in row else "" for c in columns]
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -455,11 +470,12 @@ def plot_efficiency(cells: dict, costs: dict, path: Path) -> list:
     return [env for env, _ in panels]
 
 
-# (key of :func:`tables`, file stem, title) of each table the report writes.
-TABLES = (("final", "table1_final_return", "Table 1: final eval return"),
-          ("average", "table2_mean_return", "Table 2: eval return averaged over the run"),
-          ("value_error", "table3_value_error",
-           "Table 3: value error (mu - realised soft return), mean over the second half of the budget"))
+# (key of :func:`tables`, file stem, title, decimals) of each table the report writes.
+TABLES = (("final", "table1_final_return", "Table 1: final eval return", 1),
+          ("average", "table2_mean_return", "Table 2: eval return averaged over the run", 1),
+          ("value_error", "value_error_second_half",
+           "Value error (mu - realised soft return), mean over the second half of the budget", 1),
+          ("beta", "beta_second_half", "Beta, mean over the second half of the budget (bandit: expected beta)", 2))
 
 
 def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = None) -> list:
@@ -474,8 +490,9 @@ def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = N
     both = tables(cells, paper)
     written = []
     diffs = differences(cells, both)
-    outputs = [(f"{stem}{suffix}", text) for key, stem, title in TABLES
-               for suffix, text in ((".md", table_markdown(both[key], title)), (".csv", table_csv(both[key])))]
+    # a table without a cell (no run logs beta) is not written
+    outputs = [(f"{stem}{suffix}", text) for key, stem, title, decimals in TABLES if both[key]
+               for suffix, text in ((".md", table_markdown(both[key], title, decimals)), (".csv", table_csv(both[key])))]
     if diffs["final"]:
         outputs += [("differences.md", differences_markdown(diffs)), ("differences.csv", differences_csv(diffs))]
     for name, text in outputs:
@@ -487,13 +504,10 @@ def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = N
             path = out / f"{stem}_{file_stem(env)}.png"
             plot_cells(by_setting, metric, path, f"{env}: {ylabel}", ylabel)
             written.append(path)
-        logging_beta = {label: runs for label, runs in by_setting.items()
-                        if all(run.rows and "beta" in run.rows[0] for run in runs)}
+        column = {label: beta_column(runs) for label, runs in by_setting.items() if beta_column(runs)}
+        logging_beta = {label: by_setting[label] for label in column}
         if logging_beta:
             path = out / f"beta_{file_stem(env)}.png"
-            # --beta bandit's beta jumps between arms; the beta its arm probabilities expect is its trend.
-            column = {label: "beta_expected" if "beta_expected" in runs[0].rows[0] else "beta"
-                      for label, runs in logging_beta.items()}
             ylabel = "beta (bandit: expected beta)" if "beta_expected" in column.values() else "beta"
             plot_cells(logging_beta, column, path, f"{env}: beta over training", ylabel)
             written.append(path)

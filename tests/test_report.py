@@ -180,19 +180,42 @@ def test_the_efficiency_figure_sets_final_return_against_cost_per_update(runs, t
     assert "not a cost table" in capsys.readouterr().err
 
 
-def test_value_error_table_averages_the_second_half_of_each_runs_budget(tmp_path):
+def test_second_half_tables_average_the_evaluations_past_half_of_each_runs_budget(tmp_path):
     # value_error 0.5 * i at 1000 * (i + 1) transitions: past 2000 of a 4000 budget, rows 2 and 3.
     runs = [make_run(tmp_path / f"s{seed}", (1, 2, 3, 4), env="hopper", algo="stac", seed=seed, total_steps=4000)
             for seed in (0, 1)]
     short = make_run(tmp_path / "short", (1,), env="hopper", algo="sac", total_steps=4000)  # not past half yet
     cells = report.group_runs(report.find_runs(runs + [short]))
-    assert report.value_error_second_half(cells["hopper"]["STAC"][0]) == pytest.approx(1.25)
-    table = report.tables(cells)["value_error"]
-    assert table == {"hopper": {"STAC": report.Figure(1.25, 0.0, 2)}}
+    assert report.second_half_mean(cells["hopper"]["STAC"][0], "value_error") == pytest.approx(1.25)
+    both = report.tables(cells)
+    assert both["value_error"] == {"hopper": {"STAC": report.Figure(1.25, 0.0, 2)}}
+    assert both["beta"] == {}  # no run logs beta
     written = {p.name for p in report.write_report(runs + [short], tmp_path / "report")}
-    assert {"table3_value_error.md", "table3_value_error.csv"} <= written
-    assert "| env | STAC |" in (tmp_path / "report" / "table3_value_error.md").read_text()  # SAC: none yet
-    assert "| hopper | 1.2 +- 0.0 (n=2) |" in (tmp_path / "report" / "table3_value_error.md").read_text()
+    assert {"value_error_second_half.md", "value_error_second_half.csv"} <= written
+    assert "beta_second_half.md" not in written  # a table without a cell is not written
+    text = (tmp_path / "report" / "value_error_second_half.md").read_text()
+    assert "| env | STAC |" in text and "| hopper | 1.2 +- 0.0 (n=2) |" in text  # SAC: none yet
+
+
+def test_beta_is_traced_by_its_rules_column(tmp_path):
+    def run_logging(name, seed, **columns):
+        path = make_run(tmp_path / name, (1, 2), env="hopper", algo="stac", seed=seed, total_steps=2000,
+                        beta="auto" if "beta_expected" not in columns else "bandit")
+        rows = run_io.read_metrics_csv(path / "metrics.csv")
+        run_io.write_metrics_csv(path / "metrics.csv", [dict(row, **{k: v[i] for k, v in columns.items()})
+                                                        for i, row in enumerate(rows)])
+        return path
+
+    paths = [run_logging("auto0", 0, beta=(0.5, 0.3)), run_logging("auto1", 1, beta=(0.5, 0.1)),
+             run_logging("bandit", 0, beta=(1.0, 0.0), beta_expected=(0.5, 0.4))]
+    cells = report.group_runs(report.find_runs(paths))
+    assert report.beta_column(cells["hopper"]["STAC beta=auto"]) == "beta"
+    assert report.beta_column(cells["hopper"]["STAC beta=bandit"]) == "beta_expected"
+    beta = report.tables(cells)["beta"]["hopper"]
+    assert beta["STAC beta=auto"].mean == pytest.approx(0.2) and beta["STAC beta=bandit"].mean == pytest.approx(0.4)
+    written = {p.name for p in report.write_report(paths, tmp_path / "report")}
+    assert {"beta_hopper.png", "beta_second_half.md"} <= written
+    assert "| hopper | 0.20 +- 0.10 (n=2) | 0.40 +- 0.00 (n=1) |" in (tmp_path / "report" / "beta_second_half.md").read_text()
 
 
 def test_differences_are_against_table_5s_stac_in_standard_errors_of_the_difference(tmp_path):

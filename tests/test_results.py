@@ -296,7 +296,10 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
     for paths, out, paper in commands:
         cells = report.group_runs(report.find_runs(paths))
         figures = report.tables(cells, paper=paper)
-        for key, stem, title in report.TABLES:
+        for key, stem, title, decimals in report.TABLES:
+            if not figures[key]:
+                assert not (Path(out) / f"{stem}.md").exists(), (out, stem)
+                continue
             with open(Path(out) / f"{stem}.csv") as f:
                 committed = {(row["env"], row["setting"]): row for row in csv.DictReader(f)}
             recomputed = {(env, label): figure for env, row in figures[key].items() for label, figure in row.items()}
@@ -304,7 +307,7 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
             for cell, figure in recomputed.items():
                 assert close(committed[cell]["mean"], figure.mean), (out, stem, cell)
                 assert committed[cell]["std"] == "" if figure.std is None else close(committed[cell]["std"], figure.std)
-            assert (Path(out) / f"{stem}.md").read_text() == report.table_markdown(figures[key], title)
+            assert (Path(out) / f"{stem}.md").read_text() == report.table_markdown(figures[key], title, decimals)
         diffs = report.differences(cells, figures)
         assert diffs["final"], out  # every report sets its settings beside Table 5's STAC
         assert (Path(out) / "differences.md").read_text() == report.differences_markdown(diffs), out
@@ -320,7 +323,7 @@ def test_the_value_error_and_difference_statements_are_the_reports():
             return list(csv.DictReader(f))
 
     error = defaultdict(dict)
-    for row in read("table3_value_error.csv"):
+    for row in read("value_error_second_half.csv"):
         error[row["env"]][row["setting"]] = float(row["mean"])
     assert all(e["SAC"] > e["STAC"] for e in error.values()) and len(error) == 8
     assert sum(e["SAC"] > 0 for e in error.values()) == 6
