@@ -3,7 +3,7 @@ per env step) for every algorithm, counted from its update, plus measured time.
 
     python benchmarks/compute_table.py                                  # halfcheetah, paper sizes
     python benchmarks/compute_table.py --env inverted_pendulum --hidden 32,32 --batch_size 64
-    python benchmarks/compute_table.py --csv results/cost_per_update.csv  # for report --cost
+    python benchmarks/compute_table.py --env walker2d hopper --no_rates --csv results/cost_per_update.csv  # report --cost
 
 The counts are not typed in: for each algorithm the update is run once and
 
@@ -16,7 +16,8 @@ The counts are not typed in: for each algorithm the update is run once and
   10), times G.
 
 Time: ``ms/update`` is one gradient update (critics, policy, temperature,
-Polyak) inside a ``lax.scan`` of updates on a random buffer; ``env-steps/s`` is
+Polyak) inside a ``lax.scan`` of updates on a random buffer, the median of
+``--repeats`` timed scans; ``env-steps/s`` is
 training throughput of the fused loop (act, env step, insert, updates) at
 UTD 1, and at the column's G where G > 1. Compile time is excluded.
 """
@@ -103,8 +104,9 @@ def count_critic_work(agent, obs_size, action_size, batch_size) -> dict:
     return {"networks": n, "backprops": backprops, "target_calls": calls}
 
 
-def ms_per_update(agent, cfg, obs_size, action_size, updates: int) -> float:
-    """Milliseconds of one update in a compiled scan of ``updates`` updates on a random buffer."""
+def ms_per_update(agent, cfg, obs_size, action_size, updates: int, repeats: int = 1) -> float:
+    """Milliseconds of one update in a compiled scan of ``updates`` updates on a random buffer:
+    the median over ``repeats`` timed scans (a shared machine's spread is mostly upward)."""
     buf = replay_buffer.init(10_000, obs_size, action_size)
     buf = replay_buffer.insert(buf, random_batch(obs_size, action_size, 10_000, jax.random.key(5)))
 
@@ -119,9 +121,12 @@ def ms_per_update(agent, cfg, obs_size, action_size, updates: int) -> float:
 
     state = agent.init(jax.random.key(0))
     jax.block_until_ready(run(state, jax.random.key(6)))  # compile + warm up
-    t = time.perf_counter()
-    jax.block_until_ready(run(state, jax.random.key(7)))
-    return 1000.0 * (time.perf_counter() - t) / updates
+    times = []
+    for i in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(run(state, jax.random.key(7 + i)))
+        times.append(time.perf_counter() - t)
+    return 1000.0 * float(np.median(times)) / updates
 
 
 def env_steps_per_second(cfg, env, agent) -> float:
@@ -137,28 +142,15 @@ def env_steps_per_second(cfg, env, agent) -> float:
     return (int(ls.env_steps) - start) / (time.perf_counter() - t)
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="halfcheetah")
-    p.add_argument("--hidden", default="256,256")
-    p.add_argument("--batch_size", type=int, default=256)
-    p.add_argument("--num_envs", type=int, default=16)
-    p.add_argument("--updates", type=int, default=200, help="updates timed for ms/update")
-    p.add_argument("--chunk_steps", type=int, default=1000, help="transitions timed for env-steps/s")
-    p.add_argument("--algos", default=",".join(a for _, a, _ in COLUMNS), help="subset of columns, by algo name")
-    p.add_argument("--no_timing", action="store_true", help="counts only")
-    p.add_argument("--csv", metavar="PATH", help="also write the table here, one row per column "
-                   "(the cost file of python -m stac_brax.report --cost)")
-    args = p.parse_args()
-    compile_cache.enable()  # $STAC_BRAX_COMPILE_CACHE=off times cold compiles
+def measure(env_name: str, args) -> tuple:
+    """(column labels, rows) of Table 3 on ``env_name``: counts, and timings unless --no_timing."""
     wanted = set(args.algos.split(","))
     hidden = tuple(int(w) for w in args.hidden.split(","))
-
     columns, results, g1_rate = [], [], {}
     for label, algo, utd in COLUMNS:
         if algo not in wanted:
             continue
-        base = Config(env=args.env, algo=algo, utd=utd, hidden=hidden, batch_size=args.batch_size,
+        base = Config(env=env_name, algo=algo, utd=utd, hidden=hidden, batch_size=args.batch_size,
                       num_envs=args.num_envs, start_steps=0, total_steps=10 ** 7, buffer_size=100_000,
                       chunk_steps=args.chunk_steps)
         setup = runner.prepare(base)
@@ -167,7 +159,9 @@ def main():
         row = {"# critic network": counts["networks"], "# critic backprop": counts["backprops"] * utd,
                "# target critic call": counts["target_calls"] * utd}
         if not args.no_timing:
-            row["ms / update"] = ms_per_update(agent, cfg, env.observation_size, env.action_size, args.updates)
+            row["ms / update"] = ms_per_update(agent, cfg, env.observation_size, env.action_size, args.updates,
+                                               args.repeats)
+        if not (args.no_timing or args.no_rates):
             if utd == 1 or algo not in g1_rate:  # DROQ G=5 reuses DROQ G=1's UTD-1 figure
                 g1 = setup if utd == 1 else runner.prepare(dataclasses.replace(base, utd=1))
                 g1_rate[algo] = env_steps_per_second(g1.cfg, g1.env, g1.agent)
@@ -176,23 +170,46 @@ def main():
                                                else env_steps_per_second(cfg, env, agent))
         columns.append(label)
         results.append(row)
-        print(f"  measured {label}: {row}", flush=True)
+        print(f"  measured {label} on {env_name}: {row}", flush=True)
+    return columns, results
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", nargs="+", default=["halfcheetah"],
+                   help="one table per env; each algorithm at that env's preset (its dropout, for STAC)")
+    p.add_argument("--hidden", default="256,256")
+    p.add_argument("--batch_size", type=int, default=256)
+    p.add_argument("--num_envs", type=int, default=16)
+    p.add_argument("--updates", type=int, default=200, help="updates timed for ms/update")
+    p.add_argument("--repeats", type=int, default=5, help="timed scans of --updates updates; ms/update is their median")
+    p.add_argument("--chunk_steps", type=int, default=1000, help="transitions timed for env-steps/s")
+    p.add_argument("--algos", default=",".join(a for _, a, _ in COLUMNS), help="subset of columns, by algo name")
+    p.add_argument("--no_timing", action="store_true", help="counts only")
+    p.add_argument("--no_rates", action="store_true", help="counts and ms/update only (no fused-loop env-steps/s)")
+    p.add_argument("--csv", metavar="PATH", help="also write the tables here, one row per env and column "
+                   "(the cost file of python -m stac_brax.report --cost)")
+    args = p.parse_args()
+    compile_cache.enable()  # $STAC_BRAX_COMPILE_CACHE=off times cold compiles
+    tables = {env: measure(env, args) for env in args.env}
 
     if args.csv:
         import csv
 
         with open(args.csv, "w", newline="") as f:
             writer = csv.writer(f)
-            writer.writerow(["column", *results[0]])
-            writer.writerows([label, *row.values()] for label, row in zip(columns, results))
-    print(f"\nTable 3 per env step, counted from each update ({args.env}, hidden {args.hidden}, "
-          f"batch {args.batch_size}, {args.num_envs} envs, {jax.devices()[0].platform}):\n")
-    width = max(len(c) for c in columns) + 2
-    print(" " * 26 + "".join(c.rjust(width) for c in columns))
-    for name in results[0]:
-        cells = [(f"{r[name]:.2f}" if name.startswith("ms") else f"{r[name]:.0f}") if isinstance(r[name], float)
-                 else str(r[name]) for r in results]
-        print(name.ljust(26) + "".join(c.rjust(width) for c in cells))
+            writer.writerow(["env", "column", *next(iter(tables.values()))[1][0]])
+            writer.writerows([env, label, *row.values()] for env, (columns, results) in tables.items()
+                             for label, row in zip(columns, results))
+    for env, (columns, results) in tables.items():
+        print(f"\nTable 3 per env step, counted from each update ({env}, hidden {args.hidden}, "
+              f"batch {args.batch_size}, {args.num_envs} envs, {jax.devices()[0].platform}):\n")
+        width = max(len(c) for c in columns) + 2
+        print(" " * 26 + "".join(c.rjust(width) for c in columns))
+        for name in results[0]:
+            cells = [(f"{r[name]:.2f}" if name.startswith("ms") else f"{r[name]:.0f}") if isinstance(r[name], float)
+                     else str(r[name]) for r in results]
+            print(name.ljust(26) + "".join(c.rjust(width) for c in cells))
 
 
 if __name__ == "__main__":

@@ -27,8 +27,8 @@ Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
                                  TOP-SAC's optimism; for --beta bandit the beta its arm probabilities
                                  expect)
   summary_normalised.png         (--paper) every task's final returns over the paper's STAC mean
-  efficiency.png                 (--cost CSV) final return against measured ms per update, a panel per
-                                 task (the paper's computation-efficiency claim; benchmarks/compute_table.py
+  efficiency.png                 (--cost CSV) final return against measured ms of updates per transition
+                                 (ms per update x UTD), a panel per task (the paper's computation-efficiency claim; benchmarks/compute_table.py
                                  --csv writes the CSV)
 One row per env, one column per setting. With ``--paper`` the tables also get
 the paper's own figures (Tables 1-2, stac_brax/paper_results.py) in a column
@@ -419,47 +419,76 @@ def plot_summary(cells: dict, path: Path) -> list:
 
 
 def read_costs(path: Path) -> dict:
-    """{paper column ("STAC", "DROQ G=1", ...): ms per update} from a CSV with columns
-    ``column`` and ``ms / update`` (``benchmarks/compute_table.py --csv``)."""
+    """{(env, paper column): ms per update} from a CSV with columns ``column`` and ``ms / update``,
+    and optionally ``env`` (``benchmarks/compute_table.py --csv`` writes one row per env and
+    column); a row without an env (None) stands for every env."""
     try:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
-        return {row["column"]: float(row["ms / update"]) for row in rows}
+        return {(row.get("env") or None, row["column"]): float(row["ms / update"]) for row in rows}
     except (OSError, KeyError, ValueError) as err:
         raise ConfigError(f"--cost {path}: not a cost table with columns 'column' and 'ms / update' "
                           f"({type(err).__name__}: {err})") from None
 
 
-def plot_efficiency(cells: dict, costs: dict, path: Path) -> list:
-    """The paper's computation-efficiency claim, one panel per task: each algorithm's final
-    return (mean +- std over seeds) against its measured cost per update (ms, log scale).
+def cost_of(costs: dict, env: str, column: str) -> Optional[float]:
+    """``column``'s ms per update on ``env`` from :func:`read_costs`: its own row, else a row for every env."""
+    return costs.get((env, column), costs.get((None, column)))
 
-    ``costs``: :func:`read_costs`. Algorithms without a cost, or without a paper column, are
-    left out. Returns the panels' tasks (empty, and no file, when there is nothing to draw).
+
+def efficiency_points(cells: dict, costs: dict) -> list:
+    """``[(env, [(column, ms of updates per transition, mean, std, seeds)])]``, one entry per task
+    with a point: each algorithm's final return (mean and std over seeds) and its cost, ms per
+    update (:func:`cost_of`) times the runs' UTD ratio (DroQ at G = 5 pays five updates per
+    transition). Algorithms without a cost on that task, or without a paper column, are left out."""
+    panels = []
+    for env in sorted(cells):
+        points = []
+        for runs in cells[env].values():
+            column = paper_results.paper_column(runs[0].config)
+            cost = cost_of(costs, env, column) if column else None
+            if cost is not None:
+                finals = [final_return(r) for r in runs]
+                points.append((column, cost * runs[0].config["utd"], float(np.mean(finals)), float(np.std(finals)),
+                               len(runs)))
+        if points:
+            panels.append((env, sorted(points)))
+    return panels
+
+
+def plot_efficiency(cells: dict, costs: dict, path: Path) -> list:
+    """The paper's computation-efficiency claim, one panel per task of :func:`efficiency_points`:
+    final return against the measured ms of updates per transition (log scale).
+
+    ``costs``: :func:`read_costs`. Returns the panels' tasks (empty, and no file, when there is
+    nothing to draw).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = []
-    for env in sorted(cells):
-        points = []
-        for runs in cells[env].values():
-            column = paper_results.paper_column(runs[0].config)
-            if column in costs:
-                finals = [final_return(r) for r in runs]
-                points.append((column, costs[column], float(np.mean(finals)), float(np.std(finals)), len(runs)))
-        if points:
-            panels.append((env, sorted(points)))
+    panels = efficiency_points(cells, costs)
     if not panels:
         return []
+    from matplotlib.ticker import NullFormatter
+
+    # One colour per algorithm and one cost axis for every panel, so that panels compare.
+    color = {column: f"C{j}" for j, column in enumerate(sorted({p[0] for _, points in panels for p in points}))}
+    costs_drawn = [p[1] for _, points in panels for p in points]
+    low, high = min(costs_drawn) / 1.3, max(costs_drawn) * 1.3
+    ticks = [t for t in (1, 2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 40, 60, 80, 100, 150, 200, 300, 500)
+             if low <= t <= high] or [round(low, 1)]
+    ticks = ticks[::2] if len(ticks) > 7 else ticks
     fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.4), squeeze=False)
     for ax, (env, points) in zip(axes[0], panels):
-        for j, (column, cost, mean, std, n) in enumerate(points):
-            ax.errorbar(cost, mean, yerr=std, fmt="o", color=f"C{j}", capsize=3, label=f"{column} (n={n})")
+        for column, cost, mean, std, n in points:
+            ax.errorbar(cost, mean, yerr=std, fmt="o", color=color[column], capsize=3, label=f"{column} (n={n})")
         ax.set_xscale("log")
-        ax.set_xlabel("ms per update (measured)")
+        ax.set_xlim(low, high)
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel("ms of updates per transition (measured)")
         ax.set_title(env, fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

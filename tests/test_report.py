@@ -167,11 +167,23 @@ def test_figures_of_a_bridge_env_have_portable_file_names(tmp_path):
 def test_the_efficiency_figure_sets_final_return_against_cost_per_update(runs, tmp_path, capsys):
     cost = tmp_path / "cost.csv"
     cost.write_text("column,# critic network,ms / update\nSTAC,1,3.86\nSAC,2,5.52\nTQC,5,19.13\n")
-    assert report.read_costs(cost) == {"STAC": 3.86, "SAC": 5.52, "TQC": 19.13}
+    assert report.read_costs(cost) == {(None, "STAC"): 3.86, (None, "SAC"): 5.52, (None, "TQC"): 19.13}
     cells = report.group_runs(report.find_runs([runs]))
     assert "hopper" in report.plot_efficiency(cells, report.read_costs(cost), tmp_path / "e.png")
     assert (tmp_path / "e.png").stat().st_size > 0
-    assert report.plot_efficiency(cells, {"TQC": 19.13}, tmp_path / "none.png") == []  # no run has a cost
+    assert report.plot_efficiency(cells, {(None, "TQC"): 19.13}, tmp_path / "none.png") == []  # no run has a cost
+    # compute_table.py --env A B --csv: a row per env; a task without rows of its own has no panel
+    per_env = tmp_path / "per_env.csv"
+    per_env.write_text("env,column,# critic network,ms / update\nhopper,STAC,1,4.5\nhopper,SAC,2,5.5\n"
+                       "walker2d,STAC,1,3.9\n")
+    costs = report.read_costs(per_env)
+    assert report.cost_of(costs, "hopper", "STAC") == 4.5 and report.cost_of(costs, "walker2d", "STAC") == 3.9
+    assert report.cost_of(costs, "walker2d", "SAC") is None
+    assert report.cost_of(report.read_costs(cost), "walker2d", "SAC") == 5.52  # a row for every env
+    assert report.plot_efficiency(cells, costs, tmp_path / "e2.png") == ["hopper"]
+    # a point's cost is per transition: DroQ at G = 5 (the fixture's utd=5 run) pays five updates
+    [(env, points)] = report.efficiency_points(cells, {(None, "DROQ G=5"): 2.0})
+    assert env == "hopper" and points == [("DROQ G=5", 10.0, 6.0, 0.0, 1)]
     assert not (tmp_path / "none.png").exists()
     assert report.main([str(runs), "--out", str(tmp_path / "r"), "--cost", str(cost)]) == 0
     assert (tmp_path / "r" / "efficiency.png").is_file()

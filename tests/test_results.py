@@ -285,8 +285,9 @@ def report_commands():
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         command = shlex.split(block.replace("\\\n", " "))
         if command[:3] == ["python", "-m", "stac_brax.report"]:
+            values = {command[command.index(flag) + 1] for flag in ("--out", "--cost") if flag in command}
             out = command[command.index("--out") + 1]
-            yield [a for a in command[3:] if not a.startswith("--") and a != out], out, "--paper" in command
+            yield [a for a in command[3:] if not a.startswith("--") and a not in values], out, "--paper" in command
 
 
 def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
