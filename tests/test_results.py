@@ -95,6 +95,8 @@ class Batch:
 
     def value_error_ranges(self):
         """(low, high) per seed over the second half, and of the mean over seeds across its evaluations."""
+        if not self.value_error_curve.size:  # a batch still training, not past half its budget
+            return []
         return [(min(self.value_errors), max(self.value_errors)),
                 (float(self.value_error_curve.min()), float(self.value_error_curve.max()))]
 
@@ -131,7 +133,8 @@ def page_paragraphs(page: Path):
     return out
 
 
-TASK_OF_HEADING = {"Hopper": "hopper", "Walker2d": "walker2d", "HalfCheetah": "halfcheetah", "Humanoid": "humanoid",
+TASK_OF_HEADING = {"BipedalWalkerHardcore-v3": "BipedalWalkerHardcore-v3", "BipedalWalker-v3": "BipedalWalker-v3",
+                   "Hopper": "hopper", "Walker2d": "walker2d", "HalfCheetah": "halfcheetah", "Humanoid": "humanoid",
                    "Ant": "ant", "InvertedDoublePendulum-v4": "InvertedDoublePendulum-v4",
                    "Inverted double pendulum": "inverted_double_pendulum"}
 
@@ -326,6 +329,7 @@ def test_the_value_error_and_difference_statements_are_the_reports():
     error = defaultdict(dict)
     for row in read("value_error_second_half.csv"):
         error[row["env"]][row["setting"]] = float(row["mean"])
+    error = {env: e for env, e in error.items() if {"SAC", "STAC"} <= set(e)}  # the tasks with both
     assert all(e["SAC"] > e["STAC"] for e in error.values()) and len(error) == 8
     assert sum(e["SAC"] > 0 for e in error.values()) == 6
     assert {env for env, e in error.items() if e["STAC"] > 0} == {"walker2d", "halfcheetah"}
