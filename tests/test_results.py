@@ -320,8 +320,8 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
 
 
 def test_the_value_error_and_difference_statements_are_the_reports():
-    # results/README.md: SAC's value error above STAC's on every task, above zero on six, STAC's below
-    # zero on six (all but walker2d and halfcheetah); STAC's run average ahead by more than 2 SE on six.
+    # results/README.md: SAC's value error above STAC's on eight of nine tasks (not Hardcore), above zero
+    # on seven, STAC's below zero on six; STAC's run average ahead by more than 2 SE on seven.
     def read(name):
         with open(RESULTS / "report" / name) as f:
             return list(csv.DictReader(f))
@@ -330,13 +330,14 @@ def test_the_value_error_and_difference_statements_are_the_reports():
     for row in read("value_error_second_half.csv"):
         error[row["env"]][row["setting"]] = float(row["mean"])
     error = {env: e for env, e in error.items() if {"SAC", "STAC"} <= set(e)}  # the tasks with both
-    assert all(e["SAC"] > e["STAC"] for e in error.values()) and len(error) == 8
-    assert sum(e["SAC"] > 0 for e in error.values()) == 6
-    assert {env for env, e in error.items() if e["STAC"] > 0} == {"walker2d", "halfcheetah"}
+    assert len(error) == 9
+    assert {env for env, e in error.items() if e["SAC"] <= e["STAC"]} == {"BipedalWalkerHardcore-v3"}
+    assert {env for env, e in error.items() if e["SAC"] <= 0} == {"gym:Humanoid-v4", "inverted_double_pendulum"}
+    assert {env for env, e in error.items() if e["STAC"] > 0} == {"walker2d", "halfcheetah", "BipedalWalkerHardcore-v3"}
     assert sorted(error, key=lambda env: error[env]["SAC"])[-3:] == ["halfcheetah", "walker2d",
                                                                     "gym:InvertedDoublePendulum-v4"]
     gaps = [float(row["gap"]) for row in read("differences.csv") if row["table"] == "average"]
-    assert len(gaps) == 8 and sum(gap < -2 for gap in gaps) == 6
+    assert len(gaps) == 9 and sum(gap < -2 for gap in gaps) == 7
 
 
 @pytest.mark.parametrize("key", sorted(k for k in batches() if k.startswith("runs/")))
