@@ -448,9 +448,8 @@ def efficiency_points(cells: dict, costs: dict) -> list:
             column = paper_results.paper_column(runs[0].config)
             cost = cost_of(costs, env, column) if column else None
             if cost is not None:
-                finals = [final_return(r) for r in runs]
-                points.append((column, cost * runs[0].config["utd"], float(np.mean(finals)), float(np.std(finals)),
-                               len(runs)))
+                final = _mean_std([final_return(r) for r in runs])
+                points.append((column, cost * runs[0].config["utd"], final.mean, final.std, final.n))
         if points:
             panels.append((env, sorted(points)))
     return panels
@@ -533,7 +532,7 @@ def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = N
             path = out / f"{stem}_{file_stem(env)}.png"
             plot_cells(by_setting, metric, path, f"{env}: {ylabel}", ylabel)
             written.append(path)
-        column = {label: beta_column(runs) for label, runs in by_setting.items() if beta_column(runs)}
+        column = {label: found for label, runs in by_setting.items() if (found := beta_column(runs))}
         logging_beta = {label: by_setting[label] for label in column}
         if logging_beta:
             path = out / f"beta_{file_stem(env)}.png"
