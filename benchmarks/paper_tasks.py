@@ -83,9 +83,9 @@ from typing import Optional
 import numpy as np
 
 from benchmarks.pinned import launch_all, launch_overlapped, trainer_import_error, usable_cores
-# report, sweep and workers are imported here, not where used: the queue runs for days while the
+# figures, report, sweep and workers are imported here, not where used: the queue runs for days while the
 # code may change under it, and a module imported late can fail to match those imported early.
-from stac_brax import report, run_io, run_state, sweep, workers  # noqa: F401
+from stac_brax import figures, report, run_io, run_state, sweep, workers  # noqa: F401
 from stac_brax.config import ConfigError
 from stac_brax.workers import final_returns
 

@@ -33,6 +33,8 @@ Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
 One row per env, one column per setting. With ``--paper`` the tables also get
 the paper's own figures (Tables 1-2, stac_brax/paper_results.py) in a column
 "<ALGO> (paper)" beside each algorithm of the report, for the paper's tasks.
+
+The runs are read by stac_brax/run_stats.py and drawn by stac_brax/figures.py.
 """
 
 from __future__ import annotations
@@ -48,77 +50,17 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from stac_brax import compile_cache, paper_results, provenance, run_io
+from stac_brax import compile_cache, figures, paper_results, provenance, run_io
 from stac_brax import config as config_lib
 from stac_brax.config import ConfigError
-
-# Config fields that never make two runs different settings (workers: how a batch's runs were spread over processes).
-_NOT_SETTINGS = config_lib.not_settings()
-
-
-class Run(NamedTuple):
-    path: Path
-    config: dict
-    rows: list  # metrics.csv rows (floats)
+from stac_brax.run_stats import (Figure, beta_column, final_return, find_runs, group_runs, mean_std, run_average,
+                                 second_half_mean)
 
 
 def file_stem(env: str) -> str:
     """``env`` as a portable file-name part: ``gym:Humanoid-v4`` -> ``gym_Humanoid-v4`` (no ':' for
     Windows checkouts and Markdown links)."""
     return re.sub(r"[^A-Za-z0-9_.-]", "_", env)
-
-
-def find_runs(paths) -> list:
-    """Every run directory at or directly below each path (batches expand into their runs)."""
-    runs = []
-    for path in map(Path, paths):
-        if not path.is_dir():
-            raise ConfigError(f"{path} is not a directory")
-        candidates = [path] if (path / "metrics.csv").is_file() else sorted(
-            p for p in path.iterdir() if (p / "metrics.csv").is_file() and (p / "config.json").is_file())
-        if not candidates:
-            raise ConfigError(f"{path} holds no run directory (no metrics.csv in it or its subdirectories)")
-        for run_dir in candidates:
-            rows = run_io.read_metrics_csv(run_dir / "metrics.csv")
-            if not rows:  # a run that diverged before its first evaluation
-                continue
-            runs.append(Run(run_dir, run_io.load_config(run_dir).to_dict(), rows))
-    return runs
-
-
-def _setting_label(config: dict, varying: list) -> str:
-    parts = [config["algo"].upper()]
-    parts += [f"{name}={config[name]:g}" if isinstance(config[name], float) else f"{name}={config[name]}"
-              for name in varying]
-    return " ".join(parts)
-
-
-def group_runs(runs: list) -> dict:
-    """{env: {setting label: [Run, ...]}}, settings labelled by the fields that vary."""
-    by_env_algo = defaultdict(list)
-    for run in runs:
-        by_env_algo[(run.config["env"], run.config["algo"])].append(run)
-    cells = defaultdict(dict)
-    for (env, _), group in sorted(by_env_algo.items()):
-        names = sorted(set().union(*[r.config for r in group]) - _NOT_SETTINGS)
-        varying = [n for n in names if len({repr(r.config.get(n)) for r in group}) > 1]
-        for run in group:
-            cells[env].setdefault(_setting_label(run.config, varying), []).append(run)
-    return dict(cells)
-
-
-class Figure(NamedTuple):
-    """One table cell: mean and std over n seeds (std None where the paper gives a mean only)."""
-
-    mean: float
-    std: Optional[float]
-    n: int
-    from_paper: bool = False
-
-
-def _mean_std(values) -> Figure:
-    values = np.asarray(values, dtype=float)
-    return Figure(float(np.mean(values)), float(np.std(values)), len(values))
 
 
 def paper_figures(cells: dict, table: dict) -> dict:
@@ -139,34 +81,6 @@ def paper_figures(cells: dict, table: dict) -> dict:
     return dict(out)
 
 
-def final_return(run) -> float:
-    """A run's last evaluation return (Table 1's figure)."""
-    return run.rows[-1]["eval_return"]
-
-
-def run_average(run) -> float:
-    """A run's evaluation returns averaged over the run (Table 2's figure)."""
-    return float(np.mean([row["eval_return"] for row in run.rows]))
-
-
-def second_half_mean(run, column: str) -> Optional[float]:
-    """A run's ``column`` of metrics.csv averaged over its evaluations past half of its budget
-    (``total_steps``); None while it has none there."""
-    half = run.config["total_steps"] / 2
-    late = [row[column] for row in run.rows if row["env_steps"] > half]
-    return float(np.mean(late)) if late else None
-
-
-def beta_column(runs: list) -> Optional[str]:
-    """The metrics.csv column that traces a setting's beta: ``beta_expected`` for --beta bandit
-    (its beta jumps between arms; the beta its arm probabilities expect is the trend), ``beta``
-    for --beta auto and TOP-SAC, None where its runs do not all log one."""
-    for column in ("beta_expected", "beta"):
-        if all(run.rows and column in run.rows[0] for run in runs):
-            return column
-    return None
-
-
 def tables(cells: dict, paper: bool = False) -> dict:
     """{"final": {env: {setting: Figure}}, "average", "value_error", "beta": ...} over each cell's seeds.
 
@@ -175,9 +89,9 @@ def tables(cells: dict, paper: bool = False) -> dict:
     with no such run (or, for "beta", no beta) too. ``paper``: add the paper's own Table 1 /
     Table 2 figures beside each algorithm (the paper gives no value-error or beta figures).
     """
-    final = {env: {label: _mean_std([final_return(r) for r in runs]) for label, runs in by_setting.items()}
+    final = {env: {label: mean_std([final_return(r) for r in runs]) for label, runs in by_setting.items()}
              for env, by_setting in cells.items()}
-    average = {env: {label: _mean_std([run_average(r) for r in runs]) for label, runs in by_setting.items()}
+    average = {env: {label: mean_std([run_average(r) for r in runs]) for label, runs in by_setting.items()}
                for env, by_setting in cells.items()}
     late = {"value_error": {}, "beta": {}}
     for env, by_setting in cells.items():
@@ -185,11 +99,11 @@ def tables(cells: dict, paper: bool = False) -> dict:
             for key, column in (("value_error", "value_error"), ("beta", beta_column(runs))):
                 values = [v for v in (second_half_mean(r, column) for r in runs) if v is not None] if column else []
                 if values:
-                    late[key].setdefault(env, {})[label] = _mean_std(values)
+                    late[key].setdefault(env, {})[label] = mean_std(values)
     if paper:
         for ours, theirs in ((final, paper_results.FINAL_RETURN), (average, paper_results.AVERAGE_RETURN)):
-            for env, figures in paper_figures(cells, theirs).items():
-                ours[env].update(figures)
+            for env, from_paper in paper_figures(cells, theirs).items():
+                ours[env].update(from_paper)
     return {"final": final, "average": average, **late}
 
 
@@ -301,203 +215,6 @@ def table_csv(table: dict) -> str:
     return buf.getvalue()
 
 
-def curves(runs: list, metric: str) -> tuple:
-    """(steps, mean, std) of ``metric`` over the runs, on the eval points all runs share."""
-    shared = sorted(set.intersection(*[{r["env_steps"] for r in run.rows} for run in runs]))
-    values = np.array([[{r["env_steps"]: r[metric] for r in run.rows}[s] for s in shared] for run in runs])
-    return np.asarray(shared), values.mean(axis=0), values.std(axis=0)
-
-
-def plot_cells(by_setting: dict, metric, path: Path, title: str, ylabel: str) -> None:
-    """One line per setting: the mean over its seeds with a shaded +-std band.
-
-    ``metric``: the metrics.csv column, or a dict of one per setting label."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.5, 4.2))
-    ax = fig.subplots()
-    for label, runs in sorted(by_setting.items()):
-        steps, mean, std = curves(runs, metric[label] if isinstance(metric, dict) else metric)
-        line, = ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
-    if metric == "value_error":
-        ax.axhline(0.0, color="black", linewidth=0.8)
-    ax.set_xlabel("transitions")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    run_io.atomic_write_bytes(path, buf.getvalue())
-
-
-def plot_batch(batch_dir: Path, path: Path) -> None:
-    """The return curves of one ``--seeds``/``--sweep`` batch directory (one figure)."""
-    cells = group_runs(find_runs([batch_dir]))
-    for env, by_setting in cells.items():
-        plot_cells(by_setting, "eval_return", path, f"{env}: eval return", "episode return")
-
-
-def _paper_means(table: dict, env: str) -> dict:
-    """The paper's row of ``table`` for ``env``'s task: {column: mean} ({} for a task it lacks)."""
-    row = table.get(paper_results.task_id(env) or "", {})
-    return {column: value[0] if isinstance(value, tuple) else value for column, value in row.items()}
-
-
-def summary_panels(cells: dict) -> list:
-    """The summary figure's panels: ``(title, value of a run, [(env, the paper's means)])``, one for
-    the final return (Table 1) and one for the run average (Table 2), each with the tasks whose
-    paper table has a STAC figure; a panel without such a task is left out."""
-    panels = []
-    for title, table, value_of in (("final return", paper_results.FINAL_RETURN, final_return),
-                                   ("run average", paper_results.AVERAGE_RETURN, run_average)):
-        rows = {env: _paper_means(table, env) for env in sorted(cells)}
-        tasks = [(env, row) for env, row in rows.items() if "STAC" in row]
-        if tasks:
-            panels.append((title, value_of, tasks))
-    return panels
-
-
-def plot_summary(cells: dict, path: Path) -> list:
-    """All tasks in one figure, two panels: each algorithm's final return (mean +- std over seeds)
-    divided by the paper's STAC final return on that task (Table 1), and its run average divided by
-    the paper's STAC run average (Table 2), with the paper's own figures (hollow) beside.
-
-    A panel leaves out the tasks whose paper table has no STAC figure (Table 1's BipedalWalker-v3
-    row does not read whole, so that task is in the run-average panel only). Returns the legend's
-    labels, one per series drawn (empty, and no file, when there is nothing to draw).
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    panels = summary_panels(cells)
-    if not panels:
-        return []
-    columns = sorted({paper_results.paper_column(runs[0].config) for _, _, tasks in panels for env, _ in tasks
-                      for runs in cells[env].values()} - {None})
-    most = max(len(tasks) for _, _, tasks in panels)
-    fig, axes = plt.subplots(len(panels), 1, figsize=(1.6 + 1.4 * most, 3.3 * len(panels)), squeeze=False)
-    width = 0.8 / max(1, len(columns))
-    labels = []
-
-    def label(name):  # a series is labelled at its first point, which need not be on the first task
-        if name in labels:
-            return None
-        labels.append(name)
-        return name
-
-    for ax, (title, value_of, tasks) in zip(axes[:, 0], panels):
-        for j, column in enumerate(columns):
-            color = f"C{j}"
-            for i, (env, row) in enumerate(tasks):
-                scale = abs(row["STAC"])
-                x = i - 0.4 + width * (j + 0.5)
-                ours = [runs for runs in cells[env].values() if paper_results.paper_column(runs[0].config) == column]
-                if ours:
-                    values = [value_of(r) for r in ours[0]]
-                    ax.errorbar(x, np.mean(values) / scale, yerr=np.std(values) / scale, fmt="o", color=color,
-                                label=label(column), capsize=3)
-                if column in row:
-                    ax.plot(x + width / 4, row[column] / scale, "o", mfc="none", color=color,
-                            label=label(f"{column} (paper)"))
-        ax.axhline(1.0, color="grey", lw=0.8, ls=":")
-        ax.set_xticks(range(len(tasks)), [f"{env}\n({paper_results.task_id(env)})" for env, _ in tasks], fontsize=8)
-        ax.set_xlim(-0.6, most - 0.4)
-        ax.set_ylabel(f"{title} / paper's STAC")
-        ax.set_title(f"{title.capitalize()} / the paper's STAC {title}", fontsize=9)
-    axes[0, 0].set_title(f"{axes[0, 0].get_title()}\nfilled: these runs (mean +- std); hollow: the paper", fontsize=9)
-    handles = [h for ax in axes[:, 0] for h in ax.get_legend_handles_labels()[0]]
-    axes[0, 0].legend(handles, [h.get_label() for h in handles], fontsize=7, ncol=2)  # every panel's series
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return labels
-
-
-def read_costs(path: Path) -> dict:
-    """{(env, paper column): ms per update} from a CSV with columns ``column`` and ``ms / update``,
-    and optionally ``env`` (``benchmarks/compute_table.py --csv`` writes one row per env and
-    column); a row without an env (None) stands for every env."""
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-        return {(row.get("env") or None, row["column"]): float(row["ms / update"]) for row in rows}
-    except (OSError, KeyError, ValueError) as err:
-        raise ConfigError(f"--cost {path}: not a cost table with columns 'column' and 'ms / update' "
-                          f"({type(err).__name__}: {err})") from None
-
-
-def cost_of(costs: dict, env: str, column: str) -> Optional[float]:
-    """``column``'s ms per update on ``env`` from :func:`read_costs`: its own row, else a row for every env."""
-    return costs.get((env, column), costs.get((None, column)))
-
-
-def efficiency_points(cells: dict, costs: dict) -> list:
-    """``[(env, [(column, ms of updates per transition, mean, std, seeds)])]``, one entry per task
-    with a point: each algorithm's final return (mean and std over seeds) and its cost, ms per
-    update (:func:`cost_of`) times the runs' UTD ratio (DroQ at G = 5 pays five updates per
-    transition). Algorithms without a cost on that task, or without a paper column, are left out."""
-    panels = []
-    for env in sorted(cells):
-        points = []
-        for runs in cells[env].values():
-            column = paper_results.paper_column(runs[0].config)
-            cost = cost_of(costs, env, column) if column else None
-            if cost is not None:
-                final = _mean_std([final_return(r) for r in runs])
-                points.append((column, cost * runs[0].config["utd"], final.mean, final.std, final.n))
-        if points:
-            panels.append((env, sorted(points)))
-    return panels
-
-
-def plot_efficiency(cells: dict, costs: dict, path: Path) -> list:
-    """The paper's computation-efficiency claim, one panel per task of :func:`efficiency_points`:
-    final return against the measured ms of updates per transition (log scale).
-
-    ``costs``: :func:`read_costs`. Returns the panels' tasks (empty, and no file, when there is
-    nothing to draw).
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    panels = efficiency_points(cells, costs)
-    if not panels:
-        return []
-    from matplotlib.ticker import NullFormatter
-
-    # One colour per algorithm and one cost axis for every panel, so that panels compare.
-    color = {column: f"C{j}" for j, column in enumerate(sorted({p[0] for _, points in panels for p in points}))}
-    costs_drawn = [p[1] for _, points in panels for p in points]
-    low, high = min(costs_drawn) / 1.3, max(costs_drawn) * 1.3
-    ticks = [t for t in (1, 2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 40, 60, 80, 100, 150, 200, 300, 500)
-             if low <= t <= high] or [round(low, 1)]
-    ticks = ticks[::2] if len(ticks) > 7 else ticks
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.4), squeeze=False)
-    for ax, (env, points) in zip(axes[0], panels):
-        for column, cost, mean, std, n in points:
-            ax.errorbar(cost, mean, yerr=std, fmt="o", color=color[column], capsize=3, label=f"{column} (n={n})")
-        ax.set_xscale("log")
-        ax.set_xlim(low, high)
-        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
-        ax.xaxis.set_minor_formatter(NullFormatter())
-        ax.set_xlabel("ms of updates per transition (measured)")
-        ax.set_title(env, fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("final return (mean +- std over seeds)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return [env for env, _ in panels]
-
-
 # (key of :func:`tables`, file stem, title, decimals) of each table the report writes.
 TABLES = (("final", "table1_final_return", "Table 1: final eval return", 1),
           ("average", "table2_mean_return", "Table 2: eval return averaged over the run", 1),
@@ -510,9 +227,9 @@ def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = N
     """Writes the tables and figures of the runs under ``paths`` to ``out``; returns the files.
 
     ``paper``: the tables also get the paper's figures beside each algorithm.
-    ``cost``: a cost table (:func:`read_costs`): also draws ``efficiency.png``.
+    ``cost``: a cost table (:func:`stac_brax.figures.read_costs`): also draws ``efficiency.png``.
     """
-    costs = read_costs(Path(cost)) if cost else None
+    costs = figures.read_costs(Path(cost)) if cost else None
     cells = group_runs(find_runs(paths))
     out.mkdir(parents=True, exist_ok=True)
     both = tables(cells, paper)
@@ -530,18 +247,18 @@ def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = N
         for metric, stem, ylabel in (("eval_return", "returns", "episode return"),
                                      ("value_error", "value_error", "value error (mu - realised soft return)")):
             path = out / f"{stem}_{file_stem(env)}.png"
-            plot_cells(by_setting, metric, path, f"{env}: {ylabel}", ylabel)
+            figures.plot_cells(by_setting, metric, path, f"{env}: {ylabel}", ylabel)
             written.append(path)
         column = {label: found for label, runs in by_setting.items() if (found := beta_column(runs))}
         logging_beta = {label: by_setting[label] for label in column}
         if logging_beta:
             path = out / f"beta_{file_stem(env)}.png"
             ylabel = "beta (bandit: expected beta)" if "beta_expected" in column.values() else "beta"
-            plot_cells(logging_beta, column, path, f"{env}: beta over training", ylabel)
+            figures.plot_cells(logging_beta, column, path, f"{env}: beta over training", ylabel)
             written.append(path)
-    if paper and plot_summary(cells, out / "summary_normalised.png"):
+    if paper and figures.plot_summary(cells, out / "summary_normalised.png"):
         written.append(out / "summary_normalised.png")
-    if costs and plot_efficiency(cells, costs, out / "efficiency.png"):
+    if costs and figures.plot_efficiency(cells, costs, out / "efficiency.png"):
         written.append(out / "efficiency.png")
     run_io.atomic_write_text(out / "provenance.txt", provenance_text(paths) + "\n")
     written.append(out / "provenance.txt")

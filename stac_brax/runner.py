@@ -439,9 +439,9 @@ def _write_outputs(run: _Run, loop_state) -> tuple:
         summary["devices"] = run.compiled.devices
     if run.writes:
         run_io.write_json(run.run_dir / "summary.json", summary)
-        from stac_brax import report
+        from stac_brax import figures
 
-        report.plot_batch(run.run_dir, run.run_dir / "learning_curves.png")
+        figures.plot_batch(run.run_dir, run.run_dir / "learning_curves.png")
         run_io.unlock(run.run_dir)
     return summary, run.rows
 

@@ -244,7 +244,7 @@ def write_batch_summary(cfg: Config, run_dir: Path, specs: list, diverged: Optio
     ``env_steps_per_second`` over all of them); runs trained one after another, as separate
     processes, get none. Raises FloatingPointError when no run wrote a summary.
     """
-    from stac_brax import report
+    from stac_brax import figures
 
     diverged = diverged or {}
     per_run = [json.loads((run_dir / spec.label / "summary.json").read_text()) for spec in specs
@@ -260,7 +260,7 @@ def write_batch_summary(cfg: Config, run_dir: Path, specs: list, diverged: Optio
         summary["env_steps_per_second"] = round(len(specs) * cfg.total_steps / max(timing["train_seconds"], 1e-9), 1)
     summary.update({"diverged": sorted(labels), "per_run": per_run})
     run_io.write_json(run_dir / "summary.json", summary)
-    report.plot_batch(run_dir, run_dir / "learning_curves.png")
+    figures.plot_batch(run_dir, run_dir / "learning_curves.png")
     return summary
 
 

@@ -68,7 +68,7 @@ def test_envs_outside_the_paper_use_defaults_and_gymnasiums_own_limit():
 def test_each_fields_kind_is_written_once_beside_its_option_and_read_by_every_user():
     import dataclasses as dc
 
-    from stac_brax import compiling, config, report, runner, sweep
+    from stac_brax import compiling, config, run_stats, runner, sweep
 
     kinds = {f.name: f.metadata["kind"] for f in dc.fields(config.Config)}
     assert set(kinds.values()) <= set(config.FIELD_KINDS)
@@ -79,8 +79,8 @@ def test_each_fields_kind_is_written_once_beside_its_option_and_read_by_every_us
     # A sweep varies traced values only (STAC's dropout rate is traced in its networks).
     assert all(kinds[name] == "traced" or name == "dropout" for name in sweep.SWEEPABLE)
     assert sweep.SWEEPABLE["beta"] == ("stac",) and sweep.SWEEPABLE["critic_lr"] == config.ALGORITHMS
-    assert report._NOT_SETTINGS >= {"seed", "seeds", "sweep", "out", "checkpoint_every", "chunk_steps", "workers"}
-    assert not report._NOT_SETTINGS & {"beta", "dropout", "eval_every", "total_steps"}
+    assert run_stats._NOT_SETTINGS >= {"seed", "seeds", "sweep", "out", "checkpoint_every", "chunk_steps", "workers"}
+    assert not run_stats._NOT_SETTINGS & {"beta", "dropout", "eval_every", "total_steps"}
     assert config.BETA_RULE_OPTIONS == {"auto": ("beta_auto_start", "beta_auto_rate", "beta_auto_down",
                                                  "beta_auto_max", "beta_auto_window"),
                                         "bandit": ("beta_bandit_arms",)}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stac_brax import paper_results, report, run_io
+from stac_brax import figures, paper_results, report, run_io, run_stats
 from stac_brax.config import Config
 
 
@@ -129,31 +129,31 @@ def test_the_summary_labels_an_algorithm_whose_first_task_lacks_it(tmp_path):
     runs = [make_run(tmp_path / "halfcheetah-stac", (1, 2), env="halfcheetah", algo="stac"),
             make_run(tmp_path / "hopper-stac", (1, 2), env="hopper", algo="stac"),
             make_run(tmp_path / "hopper-sac", (1, 2), env="hopper", algo="sac")]
-    cells = report.group_runs(report.find_runs(runs))
-    labels = report.plot_summary(cells, tmp_path / "summary.png")
+    cells = run_stats.group_runs(run_stats.find_runs(runs))
+    labels = figures.plot_summary(cells, tmp_path / "summary.png")
     assert sorted(labels) == ["SAC", "SAC (paper)", "STAC", "STAC (paper)"]
-    assert report.plot_summary({}, tmp_path / "none.png") == []
+    assert figures.plot_summary({}, tmp_path / "none.png") == []
 
 
 def test_the_summary_has_a_run_average_panel_for_the_task_table_1_lacks(tmp_path):
     # Table 1's BipedalWalker-v3 row does not read whole: that task is in the run-average panel only.
     runs = [make_run(tmp_path / "bw-stac", (1, 3), env="BipedalWalker-v3", algo="stac"),
             make_run(tmp_path / "hopper-stac", (1, 2), env="hopper", algo="stac")]
-    cells = report.group_runs(report.find_runs(runs))
-    panels = {title: [env for env, _ in tasks] for title, _, tasks in report.summary_panels(cells)}
+    cells = run_stats.group_runs(run_stats.find_runs(runs))
+    panels = {title: [env for env, _ in tasks] for title, _, tasks in figures.summary_panels(cells)}
     assert panels == {"final return": ["hopper"], "run average": ["BipedalWalker-v3", "hopper"]}
-    title, value_of, tasks = report.summary_panels(cells)[1]
+    title, value_of, tasks = figures.summary_panels(cells)[1]
     assert dict(tasks)["BipedalWalker-v3"]["STAC"] == 229.16 and dict(tasks)["hopper"]["SAC"] == 1029.88
     assert value_of(cells["hopper"]["STAC"][0]) == pytest.approx(1.5)  # the mean of its rows' returns
-    assert report.plot_summary(cells, tmp_path / "summary.png") == ["STAC", "STAC (paper)"]
-    assert report.summary_panels({}) == []
+    assert figures.plot_summary(cells, tmp_path / "summary.png") == ["STAC", "STAC (paper)"]
+    assert figures.summary_panels({}) == []
 
 
 def test_runs_spread_over_workers_are_not_a_setting_of_their_own(tmp_path):
     runs = [make_run(tmp_path / "one", (1, 2), env="hopper", algo="stac", beta=0.5, workers="1"),
             make_run(tmp_path / "two", (1, 2), env="hopper", algo="stac", beta=0.5, workers="2"),
             make_run(tmp_path / "auto", (1, 2), env="hopper", algo="stac", beta="auto", workers="2")]
-    assert sorted(report.group_runs(report.find_runs(runs))["hopper"]) == ["STAC beta=0.5", "STAC beta=auto"]
+    assert sorted(run_stats.group_runs(run_stats.find_runs(runs))["hopper"]) == ["STAC beta=0.5", "STAC beta=auto"]
 
 
 def test_figures_of_a_bridge_env_have_portable_file_names(tmp_path):
@@ -167,22 +167,22 @@ def test_figures_of_a_bridge_env_have_portable_file_names(tmp_path):
 def test_the_efficiency_figure_sets_final_return_against_cost_per_update(runs, tmp_path, capsys):
     cost = tmp_path / "cost.csv"
     cost.write_text("column,# critic network,ms / update\nSTAC,1,3.86\nSAC,2,5.52\nTQC,5,19.13\n")
-    assert report.read_costs(cost) == {(None, "STAC"): 3.86, (None, "SAC"): 5.52, (None, "TQC"): 19.13}
-    cells = report.group_runs(report.find_runs([runs]))
-    assert "hopper" in report.plot_efficiency(cells, report.read_costs(cost), tmp_path / "e.png")
+    assert figures.read_costs(cost) == {(None, "STAC"): 3.86, (None, "SAC"): 5.52, (None, "TQC"): 19.13}
+    cells = run_stats.group_runs(run_stats.find_runs([runs]))
+    assert "hopper" in figures.plot_efficiency(cells, figures.read_costs(cost), tmp_path / "e.png")
     assert (tmp_path / "e.png").stat().st_size > 0
-    assert report.plot_efficiency(cells, {(None, "TQC"): 19.13}, tmp_path / "none.png") == []  # no run has a cost
+    assert figures.plot_efficiency(cells, {(None, "TQC"): 19.13}, tmp_path / "none.png") == []  # no run has a cost
     # compute_table.py --env A B --csv: a row per env; a task without rows of its own has no panel
     per_env = tmp_path / "per_env.csv"
     per_env.write_text("env,column,# critic network,ms / update\nhopper,STAC,1,4.5\nhopper,SAC,2,5.5\n"
                        "walker2d,STAC,1,3.9\n")
-    costs = report.read_costs(per_env)
-    assert report.cost_of(costs, "hopper", "STAC") == 4.5 and report.cost_of(costs, "walker2d", "STAC") == 3.9
-    assert report.cost_of(costs, "walker2d", "SAC") is None
-    assert report.cost_of(report.read_costs(cost), "walker2d", "SAC") == 5.52  # a row for every env
-    assert report.plot_efficiency(cells, costs, tmp_path / "e2.png") == ["hopper"]
+    costs = figures.read_costs(per_env)
+    assert figures.cost_of(costs, "hopper", "STAC") == 4.5 and figures.cost_of(costs, "walker2d", "STAC") == 3.9
+    assert figures.cost_of(costs, "walker2d", "SAC") is None
+    assert figures.cost_of(figures.read_costs(cost), "walker2d", "SAC") == 5.52  # a row for every env
+    assert figures.plot_efficiency(cells, costs, tmp_path / "e2.png") == ["hopper"]
     # a point's cost is per transition: DroQ at G = 5 (the fixture's utd=5 run) pays five updates
-    [(env, points)] = report.efficiency_points(cells, {(None, "DROQ G=5"): 2.0})
+    [(env, points)] = figures.efficiency_points(cells, {(None, "DROQ G=5"): 2.0})
     assert env == "hopper" and points == [("DROQ G=5", 10.0, 6.0, 0.0, 1)]
     assert not (tmp_path / "none.png").exists()
     assert report.main([str(runs), "--out", str(tmp_path / "r"), "--cost", str(cost)]) == 0
@@ -197,10 +197,10 @@ def test_second_half_tables_average_the_evaluations_past_half_of_each_runs_budge
     runs = [make_run(tmp_path / f"s{seed}", (1, 2, 3, 4), env="hopper", algo="stac", seed=seed, total_steps=4000)
             for seed in (0, 1)]
     short = make_run(tmp_path / "short", (1,), env="hopper", algo="sac", total_steps=4000)  # not past half yet
-    cells = report.group_runs(report.find_runs(runs + [short]))
-    assert report.second_half_mean(cells["hopper"]["STAC"][0], "value_error") == pytest.approx(1.25)
+    cells = run_stats.group_runs(run_stats.find_runs(runs + [short]))
+    assert run_stats.second_half_mean(cells["hopper"]["STAC"][0], "value_error") == pytest.approx(1.25)
     both = report.tables(cells)
-    assert both["value_error"] == {"hopper": {"STAC": report.Figure(1.25, 0.0, 2)}}
+    assert both["value_error"] == {"hopper": {"STAC": run_stats.Figure(1.25, 0.0, 2)}}
     assert both["beta"] == {}  # no run logs beta
     written = {p.name for p in report.write_report(runs + [short], tmp_path / "report")}
     assert {"value_error_second_half.md", "value_error_second_half.csv"} <= written
@@ -220,9 +220,9 @@ def test_beta_is_traced_by_its_rules_column(tmp_path):
 
     paths = [run_logging("auto0", 0, beta=(0.5, 0.3)), run_logging("auto1", 1, beta=(0.5, 0.1)),
              run_logging("bandit", 0, beta=(1.0, 0.0), beta_expected=(0.5, 0.4))]
-    cells = report.group_runs(report.find_runs(paths))
-    assert report.beta_column(cells["hopper"]["STAC beta=auto"]) == "beta"
-    assert report.beta_column(cells["hopper"]["STAC beta=bandit"]) == "beta_expected"
+    cells = run_stats.group_runs(run_stats.find_runs(paths))
+    assert run_stats.beta_column(cells["hopper"]["STAC beta=auto"]) == "beta"
+    assert run_stats.beta_column(cells["hopper"]["STAC beta=bandit"]) == "beta_expected"
     beta = report.tables(cells)["beta"]["hopper"]
     assert beta["STAC beta=auto"].mean == pytest.approx(0.2) and beta["STAC beta=bandit"].mean == pytest.approx(0.4)
     written = {p.name for p in report.write_report(paths, tmp_path / "report")}
@@ -237,7 +237,7 @@ def test_differences_are_against_table_5s_stac_in_standard_errors_of_the_differe
     paths += [make_run(tmp_path / f"auto{seed}", (0, r), env="hopper", algo="stac", seed=seed, beta="auto")
               for seed, r in enumerate((20, 60))]
     paths += [make_run(tmp_path / "sac", (0, 5), env="hopper", algo="sac")]
-    cells = report.group_runs(report.find_runs(paths))
+    cells = run_stats.group_runs(run_stats.find_runs(paths))
     assert report.reference_setting("hopper", cells["hopper"]) == "STAC beta=0.5"
     diffs = report.differences(cells, report.tables(cells))
     auto = diffs["final"]["hopper"]["STAC beta=auto"]
@@ -253,6 +253,6 @@ def test_differences_are_against_table_5s_stac_in_standard_errors_of_the_differe
     # no Table 5 STAC among the runs (another beta only), or not one of the paper's tasks: no differences
     other = [make_run(tmp_path / "b1", (1, 2), env="hopper", algo="stac", beta=1.0),
              make_run(tmp_path / "p", (1, 2), env="inverted_pendulum", algo="stac")]
-    cells = report.group_runs(report.find_runs(other))
+    cells = run_stats.group_runs(run_stats.find_runs(other))
     assert report.differences(cells, report.tables(cells)) == {"final": {}, "average": {}}
     assert "differences.md" not in {p.name for p in report.write_report(other, tmp_path / "none")}

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stac_brax import paper_results, provenance, report
+from stac_brax import paper_results, provenance, report, run_stats
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
@@ -76,13 +76,13 @@ class Batch:
     def __init__(self, path: Path):
         self.path = path
         self.name = path.name
-        self.runs = sorted(report.find_runs([path]), key=lambda run: run.config["seed"])
+        self.runs = sorted(run_stats.find_runs([path]), key=lambda run: run.config["seed"])
         self.budget = self.runs[0].config["total_steps"]
         self.finals = [run.rows[-1]["eval_return"] for run in self.runs]
         self.averages = [float(np.mean([row["eval_return"] for row in run.rows])) for run in self.runs]
         self.value_errors = [float(np.mean([row["value_error"] for row in run.rows
                                             if row["env_steps"] > self.budget / 2])) for run in self.runs]
-        steps, mean, _ = report.curves(self.runs, "value_error")
+        steps, mean, _ = run_stats.curves(self.runs, "value_error")
         self.value_error_curve = mean[steps > self.budget / 2]
         self.value_error_end = float(np.mean([run.rows[-1]["value_error"] for run in self.runs]))
 
@@ -298,7 +298,7 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
     commands = list(report_commands())
     assert [out for _, out, _ in commands] == ["results/report", "results/report_beta"]
     for paths, out, paper in commands:
-        cells = report.group_runs(report.find_runs(paths))
+        cells = run_stats.group_runs(run_stats.find_runs(paths))
         figures = report.tables(cells, paper=paper)
         for key, stem, title, decimals in report.TABLES:
             if not figures[key]:
@@ -344,7 +344,7 @@ def test_the_value_error_and_difference_statements_are_the_reports():
 def test_a_batchs_seeds_share_a_config_reach_the_budget_and_have_provenance(key):
     batch = batches()[key]
     # the fields that say how a seed was run, not what it trained (the report's, too)
-    configs = [{k: v for k, v in run.config.items() if k not in report._NOT_SETTINGS} for run in batch.runs]
+    configs = [{k: v for k, v in run.config.items() if k not in run_stats._NOT_SETTINGS} for run in batch.runs]
     assert all(c == configs[0] for c in configs), f"{key}: its seeds' configs differ beyond the seed"
     if not (batch.path / "summary.json").is_file():  # still training: its seeds so far
         return
