@@ -1,7 +1,7 @@
 """The paper's tasks, STAC, SAC and the baselines, 5 seeds each at the paper's budgets: the batches of results/.
 
     python benchmarks/paper_tasks.py              # train every batch not yet done, one per core
-    python benchmarks/paper_tasks.py --status     # each batch's progress, as a Markdown table
+    python benchmarks/paper_tasks.py --status     # each batch's progress and seed-hours left, as a Markdown table
     python benchmarks/paper_tasks.py --only walker2d halfcheetah
     python benchmarks/paper_tasks.py --study beta  # --beta auto and beta 0 beside Table 5's beta
     python benchmarks/paper_tasks.py --study bandit  # --beta bandit beside them
@@ -264,7 +264,8 @@ def progress(directory: Path) -> Optional[dict]:
     Keys: ``seeds`` (with rows), ``transitions`` (of the least advanced seed), ``most`` (of
     the most advanced one: a ``--workers`` batch's workers go at their own pace), ``last`` and
     ``average`` (mean, std over seeds of the last common evaluation and of the evaluations
-    averaged up to it), ``rate`` (mean transitions per training second per seed).
+    averaged up to it), ``rate`` (mean transitions per training second per seed), ``trained``
+    (transitions summed over the seeds).
     """
     runs = [run_io.read_metrics_csv(p) for p in sorted(directory.glob("seed*/metrics.csv"))]
     runs = [rows for rows in runs if rows]
@@ -278,7 +279,8 @@ def progress(directory: Path) -> Optional[dict]:
     return {"seeds": len(runs), "transitions": int(steps),
             "most": int(max(rows[-1]["env_steps"] for rows in runs)), "last": (float(np.mean(last)), float(np.std(last))),
             "average": (float(np.mean(average)), float(np.std(average))),
-            "rate": float(np.mean(rate)) if rate else float("nan")}
+            "rate": float(np.mean(rate)) if rate else float("nan"),
+            "trained": int(sum(rows[-1]["env_steps"] for rows in runs))}
 
 
 def writers_here(out: Path) -> list:
@@ -288,19 +290,32 @@ def writers_here(out: Path) -> list:
 
 
 def status_table(batches, out: Path) -> str:
-    """One Markdown row per batch: state, transitions per seed, returns so far, rate."""
+    """One Markdown row per batch: state, transitions per seed, returns so far, rate, and the
+    seed-hours left at that rate (a seed on one core; the seeds a batch has not begun at its
+    seeds' rate), then a line with the total over the batches that have a rate."""
     lines = ["| batch | state | seeds | transitions per seed | last eval return | average so far | "
-             "transitions/s per seed |", "|---|---|---|---|---|---|---|"]
+             "transitions/s per seed | seed-hours left |", "|---|---|---|---|---|---|---|---|"]
+    hours_left, without_rate = 0.0, []
     for batch in batches:
         d, budget = batch.run_dir(out), batch.task.total_steps
         p = progress(d)
+        done = state(d) == "done"
         if p is None:
-            lines.append(f"| {d.name} | {state(d)} | 0 | 0 of {budget:,} | - | - | - |")
+            lines.append(f"| {d.name} | {state(d)} | 0 | 0 of {budget:,} | - | - | - | {'0' if done else '-'} |")
+            without_rate += [] if done else [d.name]
             continue
+        hours = 0.0 if done else max(0, SEEDS * budget - p["trained"]) / p["rate"] / 3600
+        if np.isfinite(hours):
+            hours_left += hours
         ahead = f" (up to {p['most']:,})" if p["most"] > p["transitions"] else ""
         lines.append(f"| {d.name} | {state(d)} | {p['seeds']} | {p['transitions']:,}{ahead} of {budget:,} | "
                      f"{p['last'][0]:.1f} +- {p['last'][1]:.1f} | {p['average'][0]:.1f} +- {p['average'][1]:.1f} | "
-                     f"{p['rate']:.1f} |")
+                     f"{p['rate']:.1f} | {hours:.1f} |")
+    lines.append("")
+    lines.append(f"Seed-hours left in the batches with a rate: {hours_left:.1f} (one seed per core; the rate "
+                 "so far includes the fast random-action start)" + (
+                     f"; not begun, so no rate yet: {len(without_rate)} batches ({', '.join(without_rate)})"
+                     if without_rate else ""))
     return "\n".join(lines)
 
 

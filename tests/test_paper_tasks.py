@@ -100,8 +100,12 @@ def test_state_and_progress_read_the_batch_files(tmp_path):
     (d / "summary.json").write_text("{}")
     assert paper_tasks.state(d) == "done"
     table = paper_tasks.status_table(paper_tasks.CAMPAIGN[2:4], tmp_path)
-    assert "| walker2d-stac-300k | done | 2 | 2,000 (up to 3,000) of 300,000 | 30.0 +- 10.0 | 25.0 +- 10.0 | 10.0 |" in table
-    assert "| walker2d-sac-300k | new | 0 |" in table
+    assert "| walker2d-stac-300k | done | 2 | 2,000 (up to 3,000) of 300,000 | 30.0 +- 10.0 | 25.0 +- 10.0 | 10.0 | 0.0 |" in table
+    assert "| walker2d-sac-300k | new | 0 | 0 of 300,000 | - | - | - | - |" in table
+    (d / "summary.json").unlink()  # 5 seeds x 300,000 less the 5,000 trained, at 10 transitions/s
+    table = paper_tasks.status_table(paper_tasks.CAMPAIGN[2:4], tmp_path)
+    assert f"| 10.0 | {(5 * 300_000 - 5_000) / 10 / 3600:.1f} |" in table
+    assert "Seed-hours left in the batches with a rate: 41.5" in table and "1 batches (walker2d-sac-300k)" in table
 
 
 def test_the_pinned_launcher_runs_every_job_and_returns_exit_codes(tmp_path):
