@@ -58,10 +58,12 @@ LayerNorm) on walker2d and hopper with their Table 4/5 presets
 BipedalWalkerHardcore-v3) step Gymnasium's envs through the bridge, with their
 own time limits (1600 and 2000 steps).
 
-``--status`` reads only metrics.csv: per batch, the transitions of the least
+``--status`` reads each batch's files: its state (from summary.json, lock and resume
+files) and, from metrics.csv, the transitions of the least
 advanced seed (and of the most advanced, where they differ), the mean +- std over seeds of the last evaluation every seed
 has reached and of the evaluations averaged up to it, and the training rate
-(transitions per second per seed, from ``train_seconds``).
+(transitions per second per seed, from ``train_seconds``), with the seed-hours left at that
+rate, and their total over the batches.
 """
 
 from __future__ import annotations

@@ -96,7 +96,10 @@ class Config:
     """Every setting of a run. ``None`` means: take the env's paper preset."""
 
     env: str = option("halfcheetah",
-        "Env name: ant, halfcheetah, hopper, humanoid, inverted_double_pendulum, walker2d, or any Brax env.")
+        "Env name: the paper's MJX tasks ant, halfcheetah, hopper, humanoid, inverted_double_pendulum, "
+        "walker2d (or their Gymnasium ids, Hopper-v4...); its Box2D tasks BipedalWalker-v3 and "
+        "BipedalWalkerHardcore-v3; gym:<id> for any Gymnasium env (stepped on the host); brax:<name> for "
+        "Brax's envs (plain name where it does not collide: inverted_pendulum).")
     algo: str = option("stac", "Algorithm: stac, or a paper baseline: sac, droq, tqc, topsac, redq.")
     num_envs: int = option(16, "Envs stepped as one batch; one vector step adds num_envs transitions.")
     utd: float = option(1,
