@@ -267,7 +267,8 @@ def progress(directory: Path) -> Optional[dict]:
     the most advanced one: a ``--workers`` batch's workers go at their own pace), ``last`` and
     ``average`` (mean, std over seeds of the last common evaluation and of the evaluations
     averaged up to it), ``rate`` (mean transitions per training second per seed), ``trained``
-    (transitions summed over the seeds).
+    (transitions summed over the seeds), ``lead_rate`` (the most advanced seed's rate: the one
+    least inflated by the fast random-action start).
     """
     runs = [run_io.read_metrics_csv(p) for p in sorted(directory.glob("seed*/metrics.csv"))]
     runs = [rows for rows in runs if rows]
@@ -282,7 +283,9 @@ def progress(directory: Path) -> Optional[dict]:
             "most": int(max(rows[-1]["env_steps"] for rows in runs)), "last": (float(np.mean(last)), float(np.std(last))),
             "average": (float(np.mean(average)), float(np.std(average))),
             "rate": float(np.mean(rate)) if rate else float("nan"),
-            "trained": int(sum(rows[-1]["env_steps"] for rows in runs))}
+            "trained": int(sum(rows[-1]["env_steps"] for rows in runs)),
+            "lead_rate": max(((rows[-1]["env_steps"], rows[-1]["env_steps"] / rows[-1]["train_seconds"])
+                              for rows in runs if rows[-1]["train_seconds"] > 0), default=(0, float("nan")))[1]}
 
 
 def writers_here(out: Path) -> list:
@@ -293,8 +296,8 @@ def writers_here(out: Path) -> list:
 
 def status_table(batches, out: Path) -> str:
     """One Markdown row per batch: state, transitions per seed, returns so far, rate, and the
-    seed-hours left at that rate (a seed on one core; the seeds a batch has not begun at its
-    seeds' rate), then a line with the total over the batches that have a rate."""
+    seed-hours left at its most advanced seed's rate (a seed on one core; the seeds a batch has
+    not begun at that rate too), then a line with the total over the batches that have a rate."""
     lines = ["| batch | state | seeds | transitions per seed | last eval return | average so far | "
              "transitions/s per seed | seed-hours left |", "|---|---|---|---|---|---|---|---|"]
     hours_left, without_rate = 0.0, []
@@ -306,7 +309,7 @@ def status_table(batches, out: Path) -> str:
             lines.append(f"| {d.name} | {state(d)} | 0 | 0 of {budget:,} | - | - | - | {'0' if done else '-'} |")
             without_rate += [] if done else [d.name]
             continue
-        hours = 0.0 if done else max(0, SEEDS * budget - p["trained"]) / p["rate"] / 3600
+        hours = 0.0 if done else max(0, SEEDS * budget - p["trained"]) / p["lead_rate"] / 3600
         if np.isfinite(hours):
             hours_left += hours
         ahead = f" (up to {p['most']:,})" if p["most"] > p["transitions"] else ""
@@ -314,8 +317,8 @@ def status_table(batches, out: Path) -> str:
                      f"{p['last'][0]:.1f} +- {p['last'][1]:.1f} | {p['average'][0]:.1f} +- {p['average'][1]:.1f} | "
                      f"{p['rate']:.1f} | {hours:.1f} |")
     lines.append("")
-    lines.append(f"Seed-hours left in the batches with a rate: {hours_left:.1f} (one seed per core; the rate "
-                 "so far includes the fast random-action start)" + (
+    lines.append(f"Seed-hours left in the batches with a rate: {hours_left:.1f} (one seed per core, at each "
+                 "batch's most advanced seed's rate, which includes its fast random-action start)" + (
                      f"; not begun, so no rate yet: {len(without_rate)} batches ({', '.join(without_rate)})"
                      if without_rate else ""))
     return "\n".join(lines)

@@ -88,7 +88,7 @@ def test_state_and_progress_read_the_batch_files(tmp_path):
     p = paper_tasks.progress(d)
     assert p["seeds"] == 2 and p["transitions"] == 2000 and p["most"] == 3000
     assert p["last"] == (30.0, 10.0) and p["average"] == (25.0, 10.0)
-    assert p["rate"] == 10.0
+    assert p["rate"] == 10.0 and p["lead_rate"] == 10.0 and p["trained"] == 5000
     (d / run_io.RESUME_FILE).write_bytes(b"")
     assert paper_tasks.state(d) == "resumable"
     # a live process other than this one (this process's parent) writes it
