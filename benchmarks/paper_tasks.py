@@ -62,8 +62,8 @@ own time limits (1600 and 2000 steps).
 files) and, from metrics.csv, the transitions of the least
 advanced seed (and of the most advanced, where they differ), the mean +- std over seeds of the last evaluation every seed
 has reached and of the evaluations averaged up to it, and the training rate
-(transitions per second per seed, from ``train_seconds``), with the seed-hours left at that
-rate, and their total over the batches.
+(transitions per second per seed, from ``train_seconds``), with the seed-hours left at the
+most advanced seed's rate, and their total over the batches.
 """
 
 from __future__ import annotations
@@ -304,16 +304,17 @@ def status_table(batches, out: Path) -> str:
     for batch in batches:
         d, budget = batch.run_dir(out), batch.task.total_steps
         p = progress(d)
-        done = state(d) == "done"
+        now = state(d)
+        done = now == "done"
         if p is None:
-            lines.append(f"| {d.name} | {state(d)} | 0 | 0 of {budget:,} | - | - | - | {'0' if done else '-'} |")
+            lines.append(f"| {d.name} | {now} | 0 | 0 of {budget:,} | - | - | - | {'0' if done else '-'} |")
             without_rate += [] if done else [d.name]
             continue
         hours = 0.0 if done else max(0, SEEDS * budget - p["trained"]) / p["lead_rate"] / 3600
         if np.isfinite(hours):
             hours_left += hours
         ahead = f" (up to {p['most']:,})" if p["most"] > p["transitions"] else ""
-        lines.append(f"| {d.name} | {state(d)} | {p['seeds']} | {p['transitions']:,}{ahead} of {budget:,} | "
+        lines.append(f"| {d.name} | {now} | {p['seeds']} | {p['transitions']:,}{ahead} of {budget:,} | "
                      f"{p['last'][0]:.1f} +- {p['last'][1]:.1f} | {p['average'][0]:.1f} +- {p['average'][1]:.1f} | "
                      f"{p['rate']:.1f} | {hours:.1f} |")
     lines.append("")
