@@ -30,7 +30,9 @@ Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
   efficiency.png                 (--cost CSV) final return against measured ms of updates per transition
                                  (ms per update x UTD), a panel per task (the paper's computation-efficiency claim; benchmarks/compute_table.py
                                  --csv writes the CSV)
-One row per env, one column per setting. With ``--paper`` the tables also get
+One row per env, one column per setting. A run short of its budget (still
+training, or stopped early) is left out of every table and figure and named
+under each table, unless ``--unfinished`` takes its last evaluation as its final one. With ``--paper`` the tables also get
 the paper's own figures (Tables 1-2, stac_brax/paper_results.py) in a column
 "<ALGO> (paper)" beside each algorithm of the report, for the paper's tasks.
 
@@ -53,8 +55,8 @@ import numpy as np
 from stac_brax import compile_cache, figures, paper_results, provenance, run_io
 from stac_brax import config as config_lib
 from stac_brax.config import ConfigError
-from stac_brax.run_stats import (Figure, beta_column, final_return, find_runs, group_runs, mean_std, run_average,
-                                 second_half_mean)
+from stac_brax.run_stats import (Figure, at_budget, beta_column, final_return, find_runs, group_runs, mean_std,
+                                 run_average, second_half_mean)
 
 
 def file_stem(env: str) -> str:
@@ -223,23 +225,45 @@ TABLES = (("final", "table1_final_return", "Table 1: final eval return", 1),
           ("beta", "beta_second_half", "Beta, mean over the second half of the budget (bandit: expected beta)", 2))
 
 
-def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = None) -> list:
+def short_runs_note(short: list, kept: bool) -> str:
+    """The line under each table naming the runs short of their budget ('' where there are none)."""
+    if not short:
+        return ""
+    listed = ", ".join(f"{run.path} ({run.rows[-1]['env_steps']:,.0f} of {run.config['total_steps']:,} transitions)"
+                       for run in short)
+    return (f"\nShort of their budget, {'their last evaluation taken as final' if kept else 'left out'}: "
+            f"{listed}.\n")
+
+
+def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = None,
+                 unfinished: bool = False) -> list:
     """Writes the tables and figures of the runs under ``paths`` to ``out``; returns the files.
 
     ``paper``: the tables also get the paper's figures beside each algorithm.
     ``cost``: a cost table (:func:`stac_brax.figures.read_costs`): also draws ``efficiency.png``.
+    ``unfinished``: keep the runs short of their budget (:func:`stac_brax.run_stats.at_budget`),
+    their last evaluation as the final one; by default they are left out, and each table names them.
     """
     costs = figures.read_costs(Path(cost)) if cost else None
-    cells = group_runs(find_runs(paths))
+    runs = find_runs(paths)
+    short = [run for run in runs if not at_budget(run)]
+    if not unfinished:
+        runs = [run for run in runs if at_budget(run)]
+        if not runs:
+            raise ConfigError("no run has reached its budget (total_steps) yet: "
+                              + short_runs_note(short, False).strip() + " --unfinished reports them as they stand")
+    note = short_runs_note(short, unfinished)
+    cells = group_runs(runs)
     out.mkdir(parents=True, exist_ok=True)
     both = tables(cells, paper)
     written = []
     diffs = differences(cells, both)
     # a table without a cell (no run logs beta) is not written
     outputs = [(f"{stem}{suffix}", text) for key, stem, title, decimals in TABLES if both[key]
-               for suffix, text in ((".md", table_markdown(both[key], title, decimals)), (".csv", table_csv(both[key])))]
+               for suffix, text in ((".md", table_markdown(both[key], title, decimals) + note),
+                                            (".csv", table_csv(both[key])))]
     if diffs["final"]:
-        outputs += [("differences.md", differences_markdown(diffs)), ("differences.csv", differences_csv(diffs))]
+        outputs += [("differences.md", differences_markdown(diffs) + note), ("differences.csv", differences_csv(diffs))]
     for name, text in outputs:
         run_io.atomic_write_text(out / name, text)
         written.append(out / name)
@@ -320,13 +344,16 @@ def main(argv=None) -> int:
     parser.add_argument("--cost", metavar="CSV",
                         help="ms per update by algorithm (benchmarks/compute_table.py --csv): also draw "
                              "efficiency.png, final return against cost per update")
+    parser.add_argument("--unfinished", action="store_true",
+                        help="keep runs short of their budget (total_steps), their last evaluation as the final "
+                             "one (default: leave them out and name them under each table)")
     args = parser.parse_args(argv)
     compile_cache.enable()
     try:
         out = Path(args.out) if args.out else Path(args.run_dirs[0]) / "report"
         if not out.is_dir():
             run_io.check_writable(out)
-        written = write_report(args.run_dirs, out, args.paper, args.cost)
+        written = write_report(args.run_dirs, out, args.paper, args.cost, args.unfinished)
     except ConfigError as err:
         print(f"report: error: {err}", file=sys.stderr)
         return 2

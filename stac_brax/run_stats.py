@@ -80,6 +80,11 @@ def mean_std(values) -> Figure:
     return Figure(float(np.mean(values)), float(np.std(values)), len(values))
 
 
+def at_budget(run) -> bool:
+    """Whether a run's last evaluation is at its budget (``total_steps``); a run still training, or
+    stopped short of it, is not."""
+    return run.rows[-1]["env_steps"] >= run.config["total_steps"]
+
 
 def final_return(run) -> float:
     """A run's last evaluation return (Table 1's figure)."""

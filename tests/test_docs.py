@@ -231,7 +231,7 @@ def check_report(argv, monkeypatch):
     from stac_brax import report
 
     seen = []
-    monkeypatch.setattr(report, "write_report", lambda run_dirs, out, paper, cost=None: seen.append(run_dirs) or [])
+    monkeypatch.setattr(report, "write_report", lambda run_dirs, out, paper, cost=None, unfinished=False: seen.append(run_dirs) or [])
     assert report.main(argv) == 0
     assert seen, "report.main did not get past its argument parser"
 

@@ -12,8 +12,9 @@ from stac_brax.config import Config
 
 def make_run(path, returns, **config):
     """A run directory as train.py leaves it: config.json (resolved from the preset), and a metrics.csv
-    with one row per eval."""
+    with one row per eval, every 1000 transitions (by default up to its budget, total_steps)."""
     path.mkdir(parents=True)
+    config.setdefault("total_steps", 1000 * len(returns))
     run_io.write_json(path / "config.json", Config(**config).resolved().to_dict())
     rows = [{"env_steps": 1000 * (i + 1), "eval_return": float(r), "value_error": 0.5 * i}
             for i, r in enumerate(returns)]
@@ -202,11 +203,31 @@ def test_second_half_tables_average_the_evaluations_past_half_of_each_runs_budge
     both = report.tables(cells)
     assert both["value_error"] == {"hopper": {"STAC": run_stats.Figure(1.25, 0.0, 2)}}
     assert both["beta"] == {}  # no run logs beta
-    written = {p.name for p in report.write_report(runs + [short], tmp_path / "report")}
+    written = {p.name for p in report.write_report(runs + [short], tmp_path / "report", unfinished=True)}
     assert {"value_error_second_half.md", "value_error_second_half.csv"} <= written
     assert "beta_second_half.md" not in written  # a table without a cell is not written
     text = (tmp_path / "report" / "value_error_second_half.md").read_text()
     assert "| env | STAC |" in text and "| hopper | 1.2 +- 0.0 (n=2) |" in text  # SAC: none yet
+
+
+def test_runs_short_of_their_budget_are_left_out_and_named(tmp_path, capsys):
+    # Seed 1 is still training (2000 of 4000 transitions): its last evaluation is not a final return.
+    done = make_run(tmp_path / "b" / "seed0", (10, 20, 30, 40), env="hopper", algo="tqc", seed=0)
+    make_run(tmp_path / "b" / "seed1", (500, 900), env="hopper", algo="tqc", seed=1, total_steps=4000)
+    assert report.main([str(tmp_path / "b"), "--out", str(tmp_path / "r")]) == 0
+    assert csv_rows(tmp_path / "r" / "table1_final_return.csv")["hopper", "TQC"] == ["40.0000", "0.0000", "1"]
+    note = f"Short of their budget, left out: {tmp_path / 'b' / 'seed1'} (2,000 of 4,000 transitions)."
+    for name in ("table1_final_return.md", "table2_mean_return.md", "value_error_second_half.md"):
+        assert note in (tmp_path / "r" / name).read_text()
+    assert note in capsys.readouterr().out
+    assert report.main([str(tmp_path / "b"), "--out", str(tmp_path / "u"), "--unfinished"]) == 0
+    assert csv_rows(tmp_path / "u" / "table1_final_return.csv")["hopper", "TQC"] == ["470.0000", "430.0000", "2"]
+    assert "their last evaluation taken as final" in (tmp_path / "u" / "table1_final_return.md").read_text()
+    # Nothing at budget: an error that names the runs and the way to report them anyway.
+    assert report.main([str(tmp_path / "b" / "seed1"), "--out", str(tmp_path / "n")]) == 2
+    err = capsys.readouterr().err
+    assert "no run has reached its budget" in err and "seed1 (2,000 of 4,000" in err and "--unfinished" in err
+    assert done.is_dir()
 
 
 def test_beta_is_traced_by_its_rules_column(tmp_path):
