@@ -351,7 +351,10 @@ def _log(logger, row: dict, speed: dict) -> bool:
 
 def _last_checkpoint(run: _Run) -> str:
     if run.checkpointed is None:
-        return f"no resume checkpoint was written yet (the first comes at {run.counters.next_checkpoint} transitions)"
+        due = run.counters.next_checkpoint
+        # A stop during the evaluation that precedes the first checkpoint lands past its due point.
+        when = "was due at" if run.counters.env_steps >= due else "comes at"
+        return f"no resume checkpoint was written yet (the first {when} {due} transitions)"
     return f"the last intact checkpoint holds {run.checkpointed} transitions ({resume_file(run.run_dir, run.share)})"
 
 
@@ -377,12 +380,18 @@ def _stop_message(run: _Run, stop: BaseException) -> str:
 
 def _checkpoint(run: _Run, loop_state, env_steps: int) -> None:
     """The resume checkpoint: the whole loop state and the counters."""
+    due = run.counters.next_checkpoint
+    # The checkpoint holds the counters, so it holds the next one's due point.
     run.counters.next_checkpoint = (env_steps // run.checkpoint_every + 1) * run.checkpoint_every
     host_state = distributed.host_view(loop_state)  # every process joins the gather
     if run.writes:
         host_envs = run.host_env.host_state(host_state.env_state.obs) if hasattr(run.host_env, "host_state") else None
-        run_state.save_run_state(resume_file(run.run_dir, run.share), host_state, dataclasses.asdict(run.counters),
-                              host_envs=host_envs)
+        try:
+            run_state.save_run_state(resume_file(run.run_dir, run.share), host_state, dataclasses.asdict(run.counters),
+                                     host_envs=host_envs)
+        except BaseException:  # not written: the stop message names this one as still due
+            run.counters.next_checkpoint = due
+            raise
         run.checkpointed = env_steps
         if run.share is None:
             provenance.end_segment(run.run_dir, env_steps)

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import types
 from pathlib import Path
 
 import pytest
@@ -96,6 +97,15 @@ def test_the_command_line_says_it_in_one_line_with_exit_1(tiny_setup, tiny_compi
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("train.py: cannot write ") and "no space left" in lines[0]
     assert "no resume checkpoint was written yet" in lines[0] and lines[0].endswith("start it again with --overwrite")
+    assert "(the first was due at 800 transitions)" in lines[0]  # its write is what failed
+
+
+@pytest.mark.parametrize("env_steps, says", [(4000, "the first comes at 5000"), (5040, "the first was due at 5000")])
+def test_a_stop_before_the_first_checkpoint_says_when_it_is_due(env_steps, says):
+    # 5040: stopped in the evaluation at 5040 transitions, before the checkpoint due at 5000 was written.
+    run = types.SimpleNamespace(checkpointed=None, counters=types.SimpleNamespace(next_checkpoint=5000,
+                                                                                 env_steps=env_steps))
+    assert runner._last_checkpoint(run) == f"no resume checkpoint was written yet ({says} transitions)"
 
 
 @pytest.mark.parametrize("stop, name, code", [(KeyboardInterrupt(), "Ctrl-C", 130), (cli.Terminated(), "SIGTERM", 143)])
