@@ -14,7 +14,8 @@ import numpy as np
 
 from stac_brax import paper_results, run_io
 from stac_brax.config import ConfigError
-from stac_brax.run_stats import curves, final_return, find_runs, group_runs, mean_std, run_average
+from stac_brax.run_stats import (curves, final_return, find_runs, group_runs, mean_std, run_average,
+                                 split_by_budget)
 
 
 def plot_cells(by_setting: dict, metric, path: Path, title: str, ylabel: str) -> None:
@@ -43,8 +44,9 @@ def plot_cells(by_setting: dict, metric, path: Path, title: str, ylabel: str) ->
 
 
 def plot_batch(batch_dir: Path, path: Path) -> None:
-    """The return curves of one ``--seeds``/``--sweep`` batch directory (one figure)."""
-    cells = group_runs(find_runs([batch_dir]))
+    """The return curves of one ``--seeds``/``--sweep`` batch directory (one figure), without its
+    runs that diverged (their rows end early, and would cut every curve at that point)."""
+    cells = group_runs(split_by_budget(find_runs([batch_dir]), unfinished=True)[0])
     for env, by_setting in cells.items():
         plot_cells(by_setting, "eval_return", path, f"{env}: eval return", "episode return")
 

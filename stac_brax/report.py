@@ -4,7 +4,7 @@
 
 A RUN_DIR is a run directory (config.json + metrics.csv) or a directory
 holding run directories (a ``--seeds``/``--sweep`` batch, or a folder of
-runs); every run found is used. Runs are grouped into cells by env and by
+runs); every run found at its budget is used (below). Runs are grouped into cells by env and by
 *setting*: the algorithm plus every config field that varies between runs of
 that algorithm on that env (e.g. beta and dropout in a sweep); runs that
 differ only in seed are the seeds of one cell.
@@ -30,9 +30,10 @@ Writes to ``--out`` (default ``report/`` inside the first RUN_DIR):
   efficiency.png                 (--cost CSV) final return against measured ms of updates per transition
                                  (ms per update x UTD), a panel per task (the paper's computation-efficiency claim; benchmarks/compute_table.py
                                  --csv writes the CSV)
-One row per env, one column per setting. A run short of its budget (still
-training, or stopped early) is left out of every table and figure and named
-under each table, unless ``--unfinished`` takes its last evaluation as its final one. With ``--paper`` the tables also get
+One row per env, one column per setting. A run that diverged, and a run short
+of its budget (still training, or stopped early), are left out of every table
+and figure and named under each Markdown table; ``--unfinished`` keeps the
+short ones, their last evaluation as the final one. With ``--paper`` the tables also get
 the paper's own figures (Tables 1-2, stac_brax/paper_results.py) in a column
 "<ALGO> (paper)" beside each algorithm of the report, for the paper's tasks.
 
@@ -55,8 +56,8 @@ import numpy as np
 from stac_brax import compile_cache, figures, paper_results, provenance, run_io
 from stac_brax import config as config_lib
 from stac_brax.config import ConfigError
-from stac_brax.run_stats import (Figure, at_budget, beta_column, final_return, find_runs, group_runs, mean_std,
-                                 run_average, second_half_mean)
+from stac_brax.run_stats import (Figure, beta_column, diverged, final_return, find_runs, group_runs, mean_std,
+                                 run_average, second_half_mean, split_by_budget)
 
 
 def file_stem(env: str) -> str:
@@ -225,14 +226,19 @@ TABLES = (("final", "table1_final_return", "Table 1: final eval return", 1),
           ("beta", "beta_second_half", "Beta, mean over the second half of the budget (bandit: expected beta)", 2))
 
 
-def short_runs_note(short: list, kept: bool) -> str:
-    """The line under each table naming the runs short of their budget ('' where there are none)."""
-    if not short:
-        return ""
-    listed = ", ".join(f"{run.path} ({run.rows[-1]['env_steps']:,.0f} of {run.config['total_steps']:,} transitions)"
-                       for run in short)
-    return (f"\nShort of their budget, {'their last evaluation taken as final' if kept else 'left out'}: "
-            f"{listed}.\n")
+def left_out_note(broken: list, short: list, unfinished: bool) -> str:
+    """The lines under each Markdown table naming the runs that diverged and those short of their
+    budget (:func:`stac_brax.run_stats.split_by_budget`); '' where there are none."""
+    lines = []
+    if broken:
+        lines.append("Diverged, left out: " + ", ".join(
+            f"{run.path} (last evaluation at {run.rows[-1]['env_steps']:,.0f} transitions: {diverged(run)})"
+            for run in broken) + ".")
+    if short:
+        lines.append(f"Short of their budget, {'kept as they stand' if unfinished else 'left out'}: " + ", ".join(
+            f"{run.path} ({run.rows[-1]['env_steps']:,.0f} of {run.config['total_steps']:,} transitions)"
+            for run in short) + ".")
+    return "".join(f"\n{line}\n" for line in lines)
 
 
 def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = None,
@@ -241,18 +247,19 @@ def write_report(paths, out: Path, paper: bool = False, cost: Optional[Path] = N
 
     ``paper``: the tables also get the paper's figures beside each algorithm.
     ``cost``: a cost table (:func:`stac_brax.figures.read_costs`): also draws ``efficiency.png``.
-    ``unfinished``: keep the runs short of their budget (:func:`stac_brax.run_stats.at_budget`),
-    their last evaluation as the final one; by default they are left out, and each table names them.
+    ``unfinished``: keep the runs short of their budget, their last evaluation as the final one.
+    Runs that diverged, and by default the runs short of their budget, are left out
+    (:func:`stac_brax.run_stats.split_by_budget`), and each Markdown table names them.
     """
     costs = figures.read_costs(Path(cost)) if cost else None
-    runs = find_runs(paths)
-    short = [run for run in runs if not at_budget(run)]
-    if not unfinished:
-        runs = [run for run in runs if at_budget(run)]
-        if not runs:
-            raise ConfigError("no run has reached its budget (total_steps) yet: "
-                              + short_runs_note(short, False).strip() + " --unfinished reports them as they stand")
-    note = short_runs_note(short, unfinished)
+    found = find_runs(paths)
+    if not found:
+        raise ConfigError(f"no run under {', '.join(map(str, paths))} has an evaluation yet")
+    runs, broken, short = split_by_budget(found, unfinished)
+    note = left_out_note(broken, short, unfinished)
+    if not runs:
+        raise ConfigError("no run to report: " + " ".join(note.split())
+                          + (" --unfinished reports the short ones as they stand" if short and not unfinished else ""))
     cells = group_runs(runs)
     out.mkdir(parents=True, exist_ok=True)
     both = tables(cells, paper)
@@ -346,7 +353,8 @@ def main(argv=None) -> int:
                              "efficiency.png, final return against cost per update")
     parser.add_argument("--unfinished", action="store_true",
                         help="keep runs short of their budget (total_steps), their last evaluation as the final "
-                             "one (default: leave them out and name them under each table)")
+                             "one (default: leave them out and name them under each table; runs that diverged "
+                             "are always left out)")
     args = parser.parse_args(argv)
     compile_cache.enable()
     try:

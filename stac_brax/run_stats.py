@@ -6,6 +6,7 @@ A run is a directory with config.json and metrics.csv (one row per evaluation).
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
 from pathlib import Path
 from typing import NamedTuple, Optional
@@ -84,6 +85,33 @@ def at_budget(run) -> bool:
     """Whether a run's last evaluation is at its budget (``total_steps``); a run still training, or
     stopped short of it, is not."""
     return run.rows[-1]["env_steps"] >= run.config["total_steps"]
+
+
+def _summary(directory: Path) -> dict:
+    try:
+        return json.loads((directory / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def diverged(run) -> Optional[str]:
+    """What stopped a run that diverged (its summary.json's message, or its batch's list of the
+    runs that did); None for a run that did not."""
+    message = _summary(run.path).get("diverged")
+    if isinstance(message, str):  # a batch's own summary holds a list of labels instead
+        return message
+    return "diverged" if run.path.name in (_summary(run.path.parent).get("diverged") or []) else None
+
+
+def split_by_budget(runs: list, unfinished: bool = False) -> tuple:
+    """``(kept, diverged, short)``: the runs at their budget (:func:`at_budget`), those that
+    :func:`diverged`, and the others short of their budget (still training, or stopped). A
+    diverged run's last evaluation is the one before its numbers broke, so it is never kept;
+    ``unfinished`` keeps the short ones, their last evaluation standing as the final one."""
+    broken = [run for run in runs if diverged(run) is not None]
+    whole = [run for run in runs if diverged(run) is None]
+    short = [run for run in whole if not at_budget(run)]
+    return [run for run in whole if unfinished or at_budget(run)], broken, short
 
 
 def final_return(run) -> float:

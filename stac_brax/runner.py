@@ -132,6 +132,10 @@ def train(cfg: Config, out: Optional[str] = None, progress: bool = True, setup: 
     except KeyboardInterrupt as stop:  # Ctrl-C, or SIGTERM (cli.py turns it into a KeyboardInterrupt)
         bar.close()
         raise run_io.Stopped(_stop_message(run, stop), getattr(stop, "exit_code", 130)) from None
+    except DivergenceError as err:
+        bar.close()
+        _record_divergence(run, err)
+        raise
     if progress:
         _print_done(run, summary)
     return RunResult(run_dir, result_rows, summary, loop_state)
@@ -395,6 +399,23 @@ def _checkpoint(run: _Run, loop_state, env_steps: int) -> None:
         run.checkpointed = env_steps
         if run.share is None:
             provenance.end_segment(run.run_dir, env_steps)
+
+
+def _record_divergence(run: _Run, err: DivergenceError) -> None:
+    """Each run that stopped on divergence says so in its summary.json (with the transitions and
+    times so far): the report leaves it out, and a queue or a --workers resume does not train it
+    again, since the same seed diverges alike."""
+    if not run.writes:
+        return
+    for spec, d in zip(run.specs, run.run_dirs):
+        summary = {"env_steps": run.counters.env_steps, **_timing(run),
+                   "diverged": run.diverged.get(spec.label, str(err))}
+        if run.batched or run.share is not None:
+            summary = {"label": spec.label, "seed": spec.seed, **dict(spec.settings), **summary}
+        try:
+            run_io.write_json(d / "summary.json", summary)
+        except OSError:  # the divergence is the news; the record of it is a courtesy
+            pass
 
 
 def _timing(run: _Run) -> dict:

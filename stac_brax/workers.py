@@ -142,10 +142,12 @@ def is_worker_batch(run_dir: Path) -> bool:
 
 
 def _finished(cfg: Config, run_dir: Path, share: list) -> bool:
-    """Whether every run of a share wrote its final summary (the last vector step may overshoot)."""
+    """Whether every run of a share wrote its final summary (the last vector step may overshoot), or
+    one saying it diverged (a rerun of the same seed diverges alike)."""
     for spec in share:
         path = run_dir / spec.label / "summary.json"
-        if not path.is_file() or json.loads(path.read_text()).get("env_steps", 0) < cfg.total_steps:
+        summary = json.loads(path.read_text()) if path.is_file() else {}
+        if summary.get("env_steps", 0) < cfg.total_steps and "diverged" not in summary:
             return False
     return True
 
@@ -242,15 +244,17 @@ def write_batch_summary(cfg: Config, run_dir: Path, specs: list, diverged: Optio
     ``cfg``: the batch's config; ``specs``: its runs (:func:`sweep.runs`), each in ``run_dir/<label>``.
     ``concurrent``: whether the runs trained at the same time (then the batch gets an
     ``env_steps_per_second`` over all of them); runs trained one after another, as separate
-    processes, get none. Raises FloatingPointError when no run wrote a summary.
+    processes, get none. Raises FloatingPointError when every run diverged (no run wrote a
+    summary, or every summary says so).
     """
     from stac_brax import figures
 
     diverged = diverged or {}
     per_run = [json.loads((run_dir / spec.label / "summary.json").read_text()) for spec in specs
                if (run_dir / spec.label / "summary.json").is_file()]
-    if not per_run:
-        raise FloatingPointError(f"every run diverged; first: {next(iter(diverged.values()), 'no summary written')}")
+    if all("diverged" in s for s in per_run):
+        first = next(iter(diverged.values()), None) or next((s["diverged"] for s in per_run), "no summary written")
+        raise FloatingPointError(f"every run diverged; first: {first}")
     labels = [s["label"] for s in per_run if "diverged" in s]
     labels += [spec.label for spec in specs if not (run_dir / spec.label / "summary.json").is_file()]
     timing = {name: max(s[name] for s in per_run) for name in ("compile_seconds", "train_seconds", "eval_seconds")}

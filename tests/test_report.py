@@ -222,12 +222,43 @@ def test_runs_short_of_their_budget_are_left_out_and_named(tmp_path, capsys):
     assert note in capsys.readouterr().out
     assert report.main([str(tmp_path / "b"), "--out", str(tmp_path / "u"), "--unfinished"]) == 0
     assert csv_rows(tmp_path / "u" / "table1_final_return.csv")["hopper", "TQC"] == ["470.0000", "430.0000", "2"]
-    assert "their last evaluation taken as final" in (tmp_path / "u" / "table1_final_return.md").read_text()
+    assert "Short of their budget, kept as they stand:" in (tmp_path / "u" / "table1_final_return.md").read_text()
     # Nothing at budget: an error that names the runs and the way to report them anyway.
     assert report.main([str(tmp_path / "b" / "seed1"), "--out", str(tmp_path / "n")]) == 2
     err = capsys.readouterr().err
-    assert "no run has reached its budget" in err and "seed1 (2,000 of 4,000" in err and "--unfinished" in err
+    assert "no run to report" in err and "seed1 (2,000 of 4,000" in err and "--unfinished" in err
     assert done.is_dir()
+
+
+def test_runs_that_diverged_are_left_out_even_with_unfinished(tmp_path, capsys):
+    make_run(tmp_path / "b" / "seed0", (10, 20, 30, 40), env="hopper", algo="sac", seed=0)
+    # One run's own summary says it diverged (a single run, or a batch's run); another is only in its
+    # batch's list (a --workers batch whose worker wrote no summary).
+    own = make_run(tmp_path / "b" / "seed1", (7, 8), env="hopper", algo="sac", seed=1, total_steps=4000)
+    run_io.write_json(own / "summary.json", {"env_steps": 2000, "diverged": "non-finite critic loss before 3000"})
+    listed = make_run(tmp_path / "b" / "seed2", (9,), env="hopper", algo="sac", seed=2, total_steps=4000)
+    run_io.write_json(tmp_path / "b" / "summary.json", {"runs": 3, "diverged": ["seed2"], "per_run": []})
+    runs = run_stats.find_runs([tmp_path / "b"])
+    assert [run_stats.diverged(r) for r in runs] == [None, "non-finite critic loss before 3000", "diverged"]
+    kept, broken, short = run_stats.split_by_budget(runs, unfinished=True)
+    assert [r.path for r in kept] == [tmp_path / "b" / "seed0"] and short == []
+    assert [r.path for r in broken] == [own, listed]
+    assert report.main([str(tmp_path / "b"), "--out", str(tmp_path / "r"), "--unfinished"]) == 0
+    assert csv_rows(tmp_path / "r" / "table1_final_return.csv")["hopper", "SAC"] == ["40.0000", "0.0000", "1"]
+    text = (tmp_path / "r" / "table1_final_return.md").read_text()
+    assert (f"Diverged, left out: {own} (last evaluation at 2,000 transitions: non-finite critic loss before 3000), "
+            f"{listed} (last evaluation at 1,000 transitions: diverged).") in text
+    assert "Short of their budget" not in text
+    # Every run diverged: no report, and the error says why.
+    assert report.main([str(own), "--out", str(tmp_path / "n")]) == 2
+    assert "no run to report: Diverged, left out:" in capsys.readouterr().err
+
+
+def test_a_report_of_runs_without_an_evaluation_says_so(tmp_path, capsys):
+    run = make_run(tmp_path / "early", (), env="hopper", algo="sac", total_steps=4000)  # stopped before its first
+    (run / "metrics.csv").write_text("env_steps,eval_return\n")  # as its logger leaves it: a header, no row
+    assert report.main([str(run), "--out", str(tmp_path / "r")]) == 2
+    assert f"no run under {run} has an evaluation yet" in capsys.readouterr().err
 
 
 def test_beta_is_traced_by_its_rules_column(tmp_path):

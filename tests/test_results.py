@@ -298,7 +298,10 @@ def test_the_committed_reports_are_what_their_commands_write(monkeypatch):
     commands = list(report_commands())
     assert [out for _, out, _ in commands] == ["results/report", "results/report_beta"]
     for paths, out, paper in commands:
-        cells = run_stats.group_runs(run_stats.find_runs(paths))
+        runs = run_stats.find_runs(paths)
+        kept, broken, short = run_stats.split_by_budget(runs)
+        assert not broken and not short, (out, [run.path for run in broken + short])  # the report would leave them out
+        cells = run_stats.group_runs(kept)
         figures = report.tables(cells, paper=paper)
         for key, stem, title, decimals in report.TABLES:
             if not figures[key]:

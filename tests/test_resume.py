@@ -1,6 +1,7 @@
 """Runs that survive: resume equals an uninterrupted run, kill -9 leaves loadable files,
 the divergence guard stops cleanly, bad resume inputs fail in one line."""
 
+import json
 import os
 import shutil
 import signal
@@ -121,6 +122,9 @@ def test_divergence_stops_with_one_line_and_keeps_last_good_checkpoint(tmp_path)
     assert len(lines) == 1 and "diverged:" in lines[0] and "before 600 transitions" in lines[0], lines
     payload = run_state.read_run_state(out / run_io.RESUME_FILE)
     assert payload["progress"]["env_steps"] == 400
+    # The run's record says so: the report leaves it out, a queue does not train it again.
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["diverged"] in lines[0] and summary["env_steps"] < 600 and "train_seconds" in summary
     assert all(np.isfinite(np.asarray(x, dtype=np.float64)).all() for x in payload["leaves"]
                if np.asarray(x).dtype.kind == "f")
 

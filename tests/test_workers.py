@@ -50,6 +50,33 @@ def test_bad_worker_counts_are_refused_in_one_line(monkeypatch):
         validate(dataclasses.replace(TINY, workers="2", loop="python"))
 
 
+def test_a_run_that_diverged_is_finished_and_left_out_of_the_batch_summary(tmp_path):
+    from stac_brax import sweep
+
+    cfg = dataclasses.replace(TINY, seeds=3, workers="3", out=str(tmp_path))
+    specs = sweep.runs(cfg)
+    timing = {"compile_seconds": 1.0, "train_seconds": 10.0, "eval_seconds": 2.0}
+    for spec, ret in zip(specs, (5.0, None, 7.0)):
+        (tmp_path / spec.label).mkdir()
+        run_io.write_json(tmp_path / spec.label / "config.json", spec.config(cfg).to_dict())
+        summary = {"label": spec.label, "seed": spec.seed, "env_steps": cfg.total_steps, **timing,
+                   "final_eval_return": ret}
+        if ret is None:  # what runner._record_divergence writes for a run that stopped on divergence
+            summary = {"label": spec.label, "seed": spec.seed, "env_steps": 400, **timing, "diverged": "nan at 400"}
+        run_io.write_json(tmp_path / spec.label / "summary.json", summary)
+        run_io.write_metrics_csv(tmp_path / spec.label / "metrics.csv",
+                                 [{"env_steps": 400 if ret is None else cfg.total_steps, "eval_return": ret or 0.0}])
+    assert workers._finished(cfg, tmp_path, specs)  # a rerun of the diverged seed would diverge alike
+    summary = workers.write_batch_summary(cfg, tmp_path, specs)
+    assert summary["diverged"] == [specs[1].label] and workers.final_returns(summary) == (6.0, 1.0)
+    assert (tmp_path / "learning_curves.png").stat().st_size > 0
+    for spec in (specs[0], specs[2]):  # every run diverged: no batch summary
+        run_io.write_json(tmp_path / spec.label / "summary.json", {"label": spec.label, "env_steps": 400,
+                                                                  **timing, "diverged": "nan at 400"})
+    with pytest.raises(FloatingPointError, match="every run diverged; first: nan at 400"):
+        workers.write_batch_summary(cfg, tmp_path, specs)
+
+
 def test_cli_refuses_more_workers_than_runs(capsys):
     assert train.main(TINY_FLAGS + ["--seeds", "2", "--workers", "3", "--out", "/nonexistent/x"]) == 2
     err = capsys.readouterr().err.strip()
