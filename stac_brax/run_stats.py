@@ -108,8 +108,9 @@ def split_by_budget(runs: list, unfinished: bool = False) -> tuple:
     :func:`diverged`, and the others short of their budget (still training, or stopped). A
     diverged run's last evaluation is the one before its numbers broke, so it is never kept;
     ``unfinished`` keeps the short ones, their last evaluation standing as the final one."""
-    broken = [run for run in runs if diverged(run) is not None]
-    whole = [run for run in runs if diverged(run) is None]
+    broken, whole = [], []
+    for run in runs:  # diverged() reads summary files: once per run
+        (whole if diverged(run) is None else broken).append(run)
     short = [run for run in whole if not at_budget(run)]
     return [run for run in whole if unfinished or at_budget(run)], broken, short
 
